@@ -1,0 +1,75 @@
+"""``himem`` console entry point.
+
+Each subcommand lives in its own module ``himem.cli.<name>`` exposing ``HELP`` (one line),
+``add_arguments(parser)`` and ``main(args) -> int``. Modules are imported only when their
+subcommand runs, so a missing optional dependency never breaks the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from himem.config.base import closest
+from himem.errors import HimemError
+
+# name -> (module, one-line help shown before the module is imported)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "collect": ("himem.cli.collect", "record scripted-expert demonstrations into a store"),
+    "flow": ("himem.cli.flow", "compute the optical-flow cache of a store (Stage I preprocessing)"),
+    "train": ("himem.cli.train", "train a stage (--stage 1|2|3) from a preset plus overrides"),
+    "extract-latents": ("himem.cli.extract_latents", "store Stage-I posterior means Z^l per episode"),
+    "eval": ("himem.cli.eval", "roll a policy out closed loop on the built-in suite"),
+    "quickstart": ("himem.cli.quickstart", "collect, train all stages and ablations, evaluate, report"),
+    "serve": ("himem.cli.serve", "serve a policy over websockets (openpi-style)"),
+    "store": ("himem.cli.store", "inspect or check an episode store"),
+}
+
+
+def _available() -> dict[str, tuple[str, str]]:
+    out = {}
+    for name, (mod, hlp) in COMMANDS.items():
+        if importlib.util.find_spec(mod) is not None:
+            out[name] = (mod, hlp)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cmds = _available()
+    top = argparse.ArgumentParser(prog="himem", description="HiMem-WAM: hierarchical memory-gated world action models")
+    top.add_argument("--version", action="store_true", help="print the version and exit")
+    if not argv or argv[0] in ("-h", "--help"):
+        sub = top.add_subparsers(dest="command", metavar="COMMAND")
+        for name, (_, hlp) in cmds.items():
+            sub.add_parser(name, help=hlp)
+        top.print_help()
+        return 0
+    if argv[0] == "--version":
+        import himem
+
+        print(himem.__version__)
+        return 0
+    name = argv[0]
+    if name not in cmds:
+        print(f"himem: unknown command {name!r}{closest(name, list(cmds))}; commands: {', '.join(cmds)}", file=sys.stderr)
+        return 2
+    mod = importlib.import_module(cmds[name][0])
+    p = argparse.ArgumentParser(prog=f"himem {name}", description=getattr(mod, "HELP", cmds[name][1]))
+    mod.add_arguments(p)
+    args, unknown = p.parse_known_args(argv[1:])
+    if unknown:
+        flags = [s for a in p._actions for s in a.option_strings]
+        u = unknown[0]
+        print(f"himem {name}: unknown argument {u!r}{closest(u.split('=')[0], flags)}", file=sys.stderr)
+        return 2
+    try:
+        return int(mod.main(args) or 0)
+    except HimemError as e:
+        print(f"himem {name}: error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

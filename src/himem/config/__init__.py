@@ -1,0 +1,93 @@
+"""The top-level config and the named presets (``tiny``, ``cpu``, ``paper``).
+
+``HiMemConfig`` composes one section per component; each section module owns its dataclass and
+its per-preset values (``PRESETS``), so a preset is assembled here without one giant file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from himem.config import data as _data
+from himem.config import flow as _flow
+from himem.config import policy as _policy
+from himem.config import skills as _skills
+from himem.config import tokenizer as _tok
+from himem.config import train as _train
+from himem.config.base import apply_overrides, check, closest, from_dict, to_dict
+from himem.config.data import DataConfig
+from himem.config.flow import FlowConfig
+from himem.config.policy import PolicyConfig
+from himem.config.skills import SkillConfig
+from himem.config.tokenizer import TokenizerConfig
+from himem.config.train import TrainConfig
+from himem.errors import ConfigError
+
+__all__ = [
+    "HiMemConfig", "DataConfig", "FlowConfig", "TokenizerConfig", "SkillConfig", "PolicyConfig", "TrainConfig",
+    "PRESET_NAMES", "get_preset", "apply_overrides", "to_dict", "from_dict", "check",
+]
+
+
+@dataclass
+class HiMemConfig:
+    preset: str = "cpu"  # name of the preset this config started from
+    seed: int = 0  # global seed (python, numpy, torch; the data order derives from it)
+    data: DataConfig = field(default_factory=DataConfig)  # store, cameras, chunk K, image size
+    flow: FlowConfig = field(default_factory=FlowConfig)  # Stage I preprocessing: optical flow backend
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)  # Stage I latent-action tokenizer
+    skills: SkillConfig = field(default_factory=SkillConfig)  # Stage II dynamic-chunking skill discovery
+    policy: PolicyConfig = field(default_factory=PolicyConfig)  # encoder, planner, executor, memory, decoder
+    train1: TrainConfig = field(default_factory=TrainConfig)  # Stage I optimisation
+    train2: TrainConfig = field(default_factory=TrainConfig)  # Stage II optimisation (discovery + pretraining)
+    train3: TrainConfig = field(default_factory=TrainConfig)  # Stage III optimisation (fine-tuning)
+
+    def __post_init__(self):
+        check(self.seed >= 0, "seed", f"expected >= 0, got {self.seed}")
+
+    def train_for(self, stage: int) -> TrainConfig:
+        return {1: self.train1, 2: self.train2, 3: self.train3}[stage]
+
+
+def _tiny() -> HiMemConfig:
+    t = TrainConfig(steps=4, batch_size=4, warmup_steps=1, save_every=2, log_every=1, threads=1)
+    return HiMemConfig(
+        preset="tiny",
+        data=DataConfig(image_size=32, chunk=4, window=16),
+        flow=_flow.PRESETS["tiny"], tokenizer=_tok.PRESETS["tiny"], skills=_skills.PRESETS["tiny"], policy=_policy.PRESETS["tiny"],
+        train1=t, train2=dataclasses.replace(t), train3=dataclasses.replace(t),
+    )
+
+
+def _cpu() -> HiMemConfig:
+    return HiMemConfig(
+        preset="cpu",
+        data=DataConfig(image_size=64, chunk=8, window=48),
+        flow=_flow.PRESETS["cpu"], tokenizer=_tok.PRESETS["cpu"], skills=_skills.PRESETS["cpu"], policy=_policy.PRESETS["cpu"],
+        train1=TrainConfig(steps=1500, batch_size=64, lr=1e-3, warmup_steps=50),
+        train2=TrainConfig(steps=1500, batch_size=64, lr=1e-3, warmup_steps=50),
+        train3=TrainConfig(steps=2000, batch_size=16, lr=5e-4, warmup_steps=100),
+    )
+
+
+def _paper() -> HiMemConfig:
+    return HiMemConfig(
+        preset="paper",
+        data=DataConfig(image_size=224, chunk=16, window=64, in_memory=False, num_workers=8),
+        flow=_flow.PRESETS["paper"], tokenizer=_tok.PRESETS["paper"], skills=_skills.PRESETS["paper"], policy=_policy.PRESETS["paper"],
+        train1=TrainConfig(steps=100_000, batch_size=64, lr=1e-4, warmup_steps=2000, save_every=5000),
+        train2=TrainConfig(steps=100_000, batch_size=32, lr=5e-5, warmup_steps=2000, save_every=5000),
+        train3=TrainConfig(steps=50_000, batch_size=8, lr=2e-5, warmup_steps=1000, save_every=5000),
+    )
+
+
+_PRESETS = {"tiny": _tiny, "cpu": _cpu, "paper": _paper}
+PRESET_NAMES = tuple(_PRESETS)
+
+
+def get_preset(name: str) -> HiMemConfig:
+    """A fresh copy of a named preset; unknown names get a one-line did-you-mean error."""
+    if name not in _PRESETS:
+        raise ConfigError(f"unknown preset {name!r}{closest(name, PRESET_NAMES)}; valid presets: {', '.join(PRESET_NAMES)}")
+    return _PRESETS[name]()
