@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from himem.config import data as _data
 from himem.config import flow as _flow
+from himem.config import memory as _memory
 from himem.config import policy as _policy
 from himem.config import skills as _skills
 from himem.config import tokenizer as _tok
@@ -18,6 +19,7 @@ from himem.config import train as _train
 from himem.config.base import apply_overrides, check, closest, from_dict, to_dict
 from himem.config.data import DataConfig
 from himem.config.flow import FlowConfig
+from himem.config.memory import MemoryConfig
 from himem.config.policy import PolicyConfig
 from himem.config.skills import SkillConfig
 from himem.config.tokenizer import TokenizerConfig
@@ -25,7 +27,7 @@ from himem.config.train import TrainConfig
 from himem.errors import ConfigError
 
 __all__ = [
-    "HiMemConfig", "DataConfig", "FlowConfig", "TokenizerConfig", "SkillConfig", "PolicyConfig", "TrainConfig",
+    "HiMemConfig", "DataConfig", "FlowConfig", "TokenizerConfig", "SkillConfig", "PolicyConfig", "MemoryConfig", "TrainConfig",
     "PRESET_NAMES", "get_preset", "apply_overrides", "to_dict", "from_dict", "check",
 ]
 
@@ -38,7 +40,8 @@ class HiMemConfig:
     flow: FlowConfig = field(default_factory=FlowConfig)  # Stage I preprocessing: optical flow backend
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)  # Stage I latent-action tokenizer
     skills: SkillConfig = field(default_factory=SkillConfig)  # Stage II dynamic-chunking skill discovery
-    policy: PolicyConfig = field(default_factory=PolicyConfig)  # encoder, planner, executor, memory, decoder
+    policy: PolicyConfig = field(default_factory=PolicyConfig)  # observation encoder, planner, executor (Stage II)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)  # memory bank, gates, action decoder, Stage III losses
     train1: TrainConfig = field(default_factory=TrainConfig)  # Stage I optimisation
     train2: TrainConfig = field(default_factory=TrainConfig)  # Stage II optimisation (discovery + pretraining)
     train3: TrainConfig = field(default_factory=TrainConfig)  # Stage III optimisation (fine-tuning)
@@ -55,7 +58,7 @@ def _tiny() -> HiMemConfig:
     return HiMemConfig(
         preset="tiny",
         data=DataConfig(image_size=32, chunk=4, window=16),
-        flow=_flow.PRESETS["tiny"], tokenizer=_tok.PRESETS["tiny"], skills=_skills.PRESETS["tiny"], policy=_policy.PRESETS["tiny"],
+        flow=_flow.PRESETS["tiny"], tokenizer=_tok.PRESETS["tiny"], skills=_skills.PRESETS["tiny"], policy=_policy.PRESETS["tiny"], memory=_memory.PRESETS["tiny"],
         train1=t, train2=dataclasses.replace(t), train3=dataclasses.replace(t),
     )
 
@@ -64,7 +67,7 @@ def _cpu() -> HiMemConfig:
     return HiMemConfig(
         preset="cpu",
         data=DataConfig(image_size=64, chunk=8, window=48),
-        flow=_flow.PRESETS["cpu"], tokenizer=_tok.PRESETS["cpu"], skills=_skills.PRESETS["cpu"], policy=_policy.PRESETS["cpu"],
+        flow=_flow.PRESETS["cpu"], tokenizer=_tok.PRESETS["cpu"], skills=_skills.PRESETS["cpu"], policy=_policy.PRESETS["cpu"], memory=_memory.PRESETS["cpu"],
         train1=TrainConfig(steps=1500, batch_size=64, lr=1e-3, warmup_steps=50),
         train2=TrainConfig(steps=1500, batch_size=64, lr=1e-3, warmup_steps=50),
         train3=TrainConfig(steps=2000, batch_size=16, lr=5e-4, warmup_steps=100),
@@ -75,7 +78,7 @@ def _paper() -> HiMemConfig:
     return HiMemConfig(
         preset="paper",
         data=DataConfig(image_size=224, chunk=16, window=64, in_memory=False, num_workers=8),
-        flow=_flow.PRESETS["paper"], tokenizer=_tok.PRESETS["paper"], skills=_skills.PRESETS["paper"], policy=_policy.PRESETS["paper"],
+        flow=_flow.PRESETS["paper"], tokenizer=_tok.PRESETS["paper"], skills=_skills.PRESETS["paper"], policy=_policy.PRESETS["paper"], memory=_memory.PRESETS["paper"],
         train1=TrainConfig(steps=100_000, batch_size=64, lr=1e-4, warmup_steps=2000, save_every=5000),
         train2=TrainConfig(steps=100_000, batch_size=32, lr=5e-5, warmup_steps=2000, save_every=5000),
         train3=TrainConfig(steps=50_000, batch_size=8, lr=2e-5, warmup_steps=1000, save_every=5000),

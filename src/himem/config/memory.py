@@ -1,0 +1,79 @@
+"""Stage III section: memory bank, gates, action decoder, fine-tuning loss weights. OWNED BY the Stage III work.
+
+Eq. numbers refer to the paper (``shared/paper/himem-wam.tex``): memory_read_main / app_mem_read (read gate),
+memory_write_main / app_mem_token / app_mem_update (write gate, candidate token, update U_psi),
+app_ft_loss (L_ft), app_gate_loss (L_gate), app_teacher_memory / app_teacher_token (teacher-forced warmup).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from himem.config.base import check
+
+
+@dataclass
+class MemoryConfig:
+    # ---- memory bank ------------------------------------------------------------------------------------------
+    enabled: bool = True  # False = the --no-memory ablation (c^m = 0, x~ = x, no bank, no gates, no L_gate)
+    token_dim: int = 64  # D_m: width of a memory token gamma_t
+    max_tokens: int = 8  # N_max: bank budget; past it the oldest raw tokens are folded into one summary slot
+    heads: int = 2  # attention heads of the retrieval Attn(W_q x, W_k M, W_v M); must divide policy.hidden_dim
+    attn_dim: int = 64  # total query/key width over all heads (divisible by heads)
+    gate_hidden: int = 64  # hidden width of the gate MLPs G_r, G_w and of the token network Gamma_psi
+    write_threshold: float = 0.5  # eta: a step writes when alpha^w > eta (after warmup and at inference)
+    teacher_warmup_steps: int = 100  # optimizer steps of teacher-forced writes (b_bar = 1, gamma^teach); 0 = none
+    fixed_point_iters: int = 16  # after warmup: max no-grad Jacobi passes to resolve the write flags/tokens exactly
+    grad_unroll: int = 2  # after warmup: passes run with grad on top of the fixed point (>= 2 lets Gamma_psi learn)
+    # ---- action decoder D_act(Z^l, x~) -------------------------------------------------------------------------
+    decoder: str = "deterministic"  # "deterministic" (L2 loss) or "gmm" (Gaussian-mixture NLL, stochastic policy)
+    decoder_hidden: int = 128  # hidden width of the decoder MLP
+    decoder_layers: int = 2  # hidden layers of the decoder MLP (>= 1)
+    gmm_components: int = 4  # mixture components per action step (decoder="gmm")
+    gmm_min_std: float = 1e-3  # floor on the mixture std (normalized action units), keeps the NLL bounded
+    sample_actions: bool = False  # gmm at inference: sample (True) or take the mean of the most likely component
+    # ---- Stage III loss weights (Eq. app_ft_loss, app_gate_loss) -----------------------------------------------
+    alpha_h: float = 0.1  # alpha_h: weight of L_plan (skill latent MSE, auxiliary)
+    alpha_l: float = 0.1  # alpha_l: weight of L_exec (latent chunk MSE, auxiliary)
+    alpha_b: float = 0.1  # alpha_b: weight of L_bd (boundary-head BCE, auxiliary)
+    alpha_m: float = 0.1  # alpha_m: weight of L_gate
+    lambda_r: float = 0.01  # lambda_r: L1 sparsity on the read gate alpha^r inside L_gate
+    lambda_w: float = 0.01  # lambda_w: L1 sparsity on the write gate alpha^w inside L_gate
+    init_from_stage2: bool = True  # initialise encoder/planner/executor from RUN/stage2 when it exists
+
+    def __post_init__(self):
+        check(self.token_dim >= 1, "memory.token_dim", f"expected >= 1, got {self.token_dim}")
+        check(self.max_tokens >= 1, "memory.max_tokens", f"N_max must be >= 1, got {self.max_tokens}")
+        check(self.heads >= 1, "memory.heads", f"expected >= 1, got {self.heads}")
+        check(self.attn_dim >= self.heads and self.attn_dim % self.heads == 0, "memory.attn_dim",
+              f"expected a multiple of memory.heads={self.heads}, got {self.attn_dim}")
+        check(self.gate_hidden >= 1, "memory.gate_hidden", f"expected >= 1, got {self.gate_hidden}")
+        check(0.0 < self.write_threshold < 1.0, "memory.write_threshold", f"eta must be in (0, 1), got {self.write_threshold}")
+        check(self.teacher_warmup_steps >= 0, "memory.teacher_warmup_steps", f"expected >= 0, got {self.teacher_warmup_steps}")
+        check(self.fixed_point_iters >= 0, "memory.fixed_point_iters", f"expected >= 0, got {self.fixed_point_iters}")
+        check(self.grad_unroll >= 1, "memory.grad_unroll", f"expected >= 1, got {self.grad_unroll}")
+        check(self.decoder in ("deterministic", "gmm"), "memory.decoder",
+              f"expected 'deterministic' or 'gmm', got {self.decoder!r}")
+        check(self.decoder_hidden >= 1, "memory.decoder_hidden", f"expected >= 1, got {self.decoder_hidden}")
+        check(self.decoder_layers >= 1, "memory.decoder_layers", f"expected >= 1, got {self.decoder_layers}")
+        check(self.gmm_components >= 1, "memory.gmm_components", f"expected >= 1, got {self.gmm_components}")
+        check(self.gmm_min_std > 0, "memory.gmm_min_std", f"expected > 0, got {self.gmm_min_std}")
+        for name in ("alpha_h", "alpha_l", "alpha_b", "alpha_m", "lambda_r", "lambda_w"):
+            v = getattr(self, name)
+            check(v >= 0, f"memory.{name}", f"loss weights must be >= 0, got {v}")
+
+
+_tiny = MemoryConfig(token_dim=16, max_tokens=4, heads=2, attn_dim=16, gate_hidden=32, teacher_warmup_steps=2,
+                     fixed_point_iters=8, decoder_hidden=32, decoder_layers=1, gmm_components=2)
+PRESETS = {
+    "tiny": _tiny,
+    "cpu": MemoryConfig(token_dim=64, max_tokens=8, heads=2, attn_dim=64, gate_hidden=64, teacher_warmup_steps=500,
+                        decoder_hidden=128, decoder_layers=2),
+    "paper": MemoryConfig(token_dim=256, max_tokens=16, heads=8, attn_dim=256, gate_hidden=256, teacher_warmup_steps=5000,
+                          decoder_hidden=512, decoder_layers=2),
+}
+
+
+def no_memory(cfg: MemoryConfig) -> MemoryConfig:
+    """The --no-memory ablation of a memory section: everything equal except the bank."""
+    return replace(cfg, enabled=False)

@@ -1,0 +1,135 @@
+"""Window sampler: fixed-length windows of L steps, padded and masked at episode ends.
+
+One item per (episode, start step s) with s in [0, T-1]. Steps past the end of the episode are
+padding: ``PAD_MASK`` is False there, the arrays repeat the last valid row (images, proprio) or
+are zero (actions, sources), and ``ACTIONS_MASK`` is False (so padding and action-free steps never
+reach an action loss). Per-step sources (flow, latents, skill labels) may have fewer rows than
+the episode (Z^l has T-1); each source gets its own ``<key>_mask``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from himem import constants as C
+from himem.data.normalize import Normalizer
+from himem.data.store import EpisodeStore
+from himem.data.transforms import frames_to_tensor
+from himem.errors import DataError
+
+
+class PerStepSource(Protocol):
+    def read(self, episode_index: int, start: int, stop: int) -> np.ndarray:
+        """Rows [start, stop) of this episode's per-step array (may be shorter near its end)."""
+
+
+def _pad_rows(x: np.ndarray, L: int, mode: str) -> np.ndarray:
+    n = x.shape[0]
+    if n >= L:
+        return x[:L]
+    if mode == "edge" and n > 0:
+        pad = np.repeat(x[-1:], L - n, axis=0)
+    else:
+        pad = np.zeros((L - n,) + x.shape[1:], x.dtype)
+    return np.concatenate([x, pad], 0)
+
+
+class WindowDataset(Dataset):
+    def __init__(
+        self,
+        store: EpisodeStore,
+        cameras: Sequence[str],
+        length: int,
+        image_size: int,
+        stats: dict | None,
+        episodes: Sequence[int] | None = None,
+        sources: dict[str, PerStepSource] | None = None,
+        in_memory: bool = True,
+        starts: str = "all",
+        load_images: bool = True,
+    ):
+        """``starts``: "all" = every step s in [0, T-1]; "episode" = s = 0 only (whole-episode windows)."""
+        if length < 1:
+            raise DataError(f"WindowDataset: length must be >= 1, got {length}")
+        self.store, self.cameras, self.L, self.S = store, list(cameras), int(length), int(image_size)
+        for c in self.cameras:
+            if c not in store.cameras:
+                raise DataError(
+                    f"store {store.root}: camera {c!r} is not recorded (store cameras: {sorted(store.cameras)}); "
+                    f"set data.cameras to a subset of them"
+                )
+        self.norm = Normalizer(stats)
+        self.sources = dict(sources or {})
+        self.load_images = load_images
+        self.episodes = list(store.episode_indices() if episodes is None else episodes)
+        if not self.episodes:
+            raise DataError(f"store {store.root}: no episodes to sample from; collect some first")
+        self.lengths = {i: store.info(i).length for i in self.episodes}
+        if starts not in ("all", "episode"):
+            raise DataError(f"WindowDataset: starts must be 'all' or 'episode', got {starts!r}")
+        self.index = [(i, s) for i in self.episodes for s in (range(self.lengths[i]) if starts == "all" else [0])]
+        self._mem: dict[int, Any] = {}
+        if in_memory:
+            for i in self.episodes:
+                self._mem[i] = self._load(i, 0, self.lengths[i])
+
+    def _load(self, i: int, start: int, stop: int):
+        ep = self.store.read_window(i, start, stop, cameras=self.cameras if self.load_images else [])
+        return ep
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, k: int) -> dict[str, Any]:
+        i, s = self.index[k]
+        T = self.lengths[i]
+        e = min(s + self.L, T)
+        if i in self._mem:
+            ep = self._mem[i]
+            sl = slice(s, e)
+        else:
+            ep = self._load(i, s, e)
+            sl = slice(0, e - s)
+        n = e - s
+        pad = np.zeros(self.L, bool)
+        pad[:n] = True
+        proprio = _pad_rows(ep.proprio[sl], self.L, "edge")
+        action = _pad_rows(ep.action[sl], self.L, "zero")
+        amask = _pad_rows(ep.action_mask[sl], self.L, "zero") & pad
+        item: dict[str, Any] = {
+            C.OBS_PROPRIO: torch.from_numpy(self.norm.normalize(C.PROPRIO, proprio).astype(np.float32)),
+            C.ACTIONS: torch.from_numpy((self.norm.normalize(C.ACTION, action) * amask[:, None]).astype(np.float32)),
+            C.ACTIONS_MASK: torch.from_numpy(amask),
+            C.PAD_MASK: torch.from_numpy(pad),
+            C.TIMESTEP: torch.from_numpy(np.minimum(np.arange(s, s + self.L), T - 1)),
+            C.EPISODE_INDEX: torch.tensor(i),
+            C.EPISODE_LENGTH: torch.tensor(T),
+            C.OBS_INSTRUCTION: ep.instruction,
+        }
+        if self.load_images:
+            frames = np.stack([_pad_rows(ep.images[c][sl], self.L, "edge") for c in self.cameras], axis=1)  # (L, V, H, W, 3)
+            item[C.OBS_IMAGES] = frames_to_tensor(frames, self.S)  # (L, V, 3, S, S)
+        for key, src in self.sources.items():
+            rows = np.asarray(src.read(i, s, e))
+            m = np.zeros(self.L, bool)
+            m[: min(rows.shape[0], self.L)] = True
+            item[key] = torch.from_numpy(_pad_rows(rows.astype(np.float32), self.L, "zero"))
+            item[f"{key}_mask"] = torch.from_numpy(m)
+        return item
+
+
+def chunk_targets(seq: torch.Tensor, mask: torch.Tensor, K: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-step chunks of K: (B, L, ...) , (B, L) -> (B, L-K+1, K, ...), (B, L-K+1, K).
+
+    Chunk t holds seq[t : t+K]; the mask marks which of its entries are valid.
+    """
+    B, L = seq.shape[:2]
+    if L < K:
+        raise DataError(f"chunk_targets: window length {L} is shorter than chunk K={K}")
+    W = L - K + 1
+    idx = torch.arange(W, device=seq.device)[:, None] + torch.arange(K, device=seq.device)[None, :]  # (W, K)
+    return seq[:, idx], mask[:, idx]

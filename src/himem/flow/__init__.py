@@ -1,0 +1,1 @@
+"""Stage I preprocessing: offline optical flow (backends, normalization, the per-episode cache)."""

@@ -1,0 +1,314 @@
+"""HiMem-WAM: encoder -> gated memory -> planner -> executor -> action decoder (Stage III, paper Eq. app_ft_loss).
+
+Per step t (Appendix A.7):
+
+    x_t            = E(o_t, p_t, l)                                  encoder (per step, no mixing over time)
+    c^m_t, x~_t    = read(M_t, x_t)                                  memory (0 / x_t when M_t is empty)
+    z^h_t, b_t     = planner(x~_t, c^m_t, o_t)
+    Z^l_{t:t+K-1}  = executor(x~_t, z^h_t)
+    a_{t:t+K-1}    = D_act(Z^l, x~_t)
+    alpha^w_t      = sigma(G_w(x~_t, z^h_t, b_t)); write gamma_t to M_{t+1} if alpha^w_t > eta
+
+``forward(batch)`` runs this over a window of W = L - K + 1 decision steps *in parallel*, with the memory
+carried across the window (the bank starts empty at the window start; windows are long, cfg.data.window).
+
+* **Teacher-forced warmup** (the first ``memory.teacher_warmup_steps`` optimizer steps, Eq. app_teacher_memory):
+  writes happen at b_bar_t = 1 with gamma^teach_t = Gamma(x_t, zbar^h_t, Pool(Z^l_{t:t+K-1})). Nothing written
+  depends on memory, so one parallel pass computes the bank of every step exactly (masked attention, see
+  ``himem.models.memory``); it equals the step-by-step pass (tested).
+* **After warmup** writes are alpha^w_t > eta with gamma_t = Gamma(x~_t, z^h_t, Pool(Z^l_hat)): the flags and the
+  tokens of step t depend on the bank at t, i.e. on earlier flags and tokens. We solve this causal recursion by a
+  Jacobi fixed-point iteration of the parallel pass (no grad; start from the teacher bank): pass i recomputes all
+  flags/tokens from pass i-1's. Step t only reads steps tau < t, so once the first j writes are right they stay
+  right; the iteration reaches the exact sequential result after at most (number of writes + 1) passes and we
+  stop as soon as a pass changes nothing (bit-exact: masked slots contribute exact zeros). The encoder runs once;
+  each pass re-runs only memory/planner/executor/gates. ``memory.fixed_point_iters`` caps the passes; the metric
+  ``mem/unconverged`` is 1 when the cap was hit (then later steps are approximate). On top of the fixed point,
+  ``memory.grad_unroll`` passes run with grad (truncated backprop through memory: gradient reaches the last
+  grad_unroll - 1 write levels; >= 2 lets Gamma_psi learn from downstream losses after warmup).
+* ``memory.enabled = False`` (the --no-memory ablation): c^m = 0, x~ = x, no bank, no gates, no L_gate.
+
+The warmup step counter comes from the Trainer's ``on_step(step)`` hook (optimizer steps, not micro-batches).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any, Callable
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from himem import constants as C
+from himem.data.sampler import chunk_targets
+from himem.errors import DataError
+from himem.models.action_decoder import ActionDecoder, ActionOutput, masked_mean
+from himem.models.memory import GatedMemory, MemoryState, gate_loss, masked_mean_pool
+
+
+@dataclass
+class ModelSpec:
+    """Dimensions not in the config (they come from the store); saved with the weights as a buffer."""
+
+    proprio_dim: int  # P
+    action_dim: int  # A
+    latent_dim: int  # D_l (cfg.tokenizer.latent_dim)
+    skill_dim: int  # D_h (cfg.skills.skill_dim)
+
+    def as_tensor(self) -> Tensor:
+        return torch.tensor([getattr(self, f.name) for f in fields(self)], dtype=torch.long)
+
+    @classmethod
+    def from_tensor(cls, t: Tensor) -> "ModelSpec":
+        return cls(*[int(v) for v in t.tolist()])
+
+
+@dataclass
+class PassOutput:
+    """One pass over W decision steps (parallel) or the stack of W single steps (sequential)."""
+
+    x: Tensor  # (B, W, D) encoder states
+    x_tilde: Tensor  # (B, W, D)
+    c_m: Tensor  # (B, W, D)
+    alpha_r: Tensor  # (B, W)
+    z_h: Tensor  # (B, W, D_h)
+    b_logit: Tensor  # (B, W) boundary head (pre-sigmoid)
+    z_l: Tensor  # (B, W, K, D_l) predicted latent chunks
+    act: ActionOutput  # actions (B, W, K, A)
+    write_logit: Tensor  # (B, W) write gate (pre-sigmoid)
+    gamma: Tensor  # (B, W, D_m) candidate tokens gamma_t = Gamma(x~, z^h, Pool(Z^l_hat))
+    written: Tensor  # (B, W) bool: the write decision that built the bank read by the *next* steps
+    bank_size: Tensor  # (B, W) long: |M_t|
+
+
+def default_submodules(cfg, spec: ModelSpec) -> dict[str, nn.Module]:
+    """encoder / planner / executor from the Stage II modules (contract in /tmp/contracts.md)."""
+    from himem.models.encoder import ObservationEncoder
+    from himem.models.executor import Executor
+    from himem.models.planner import build_planner
+
+    return {
+        "encoder": ObservationEncoder(cfg.policy, len(cfg.data.cameras), spec.proprio_dim, cfg.data.image_size),
+        "planner": build_planner(cfg.policy, state_dim=cfg.policy.hidden_dim, skill_dim=spec.skill_dim,
+                                 proprio_dim=spec.proprio_dim, cameras=len(cfg.data.cameras), image_size=cfg.data.image_size),
+        "executor": Executor(cfg.policy, state_dim=cfg.policy.hidden_dim, skill_dim=spec.skill_dim,
+                             latent_dim=spec.latent_dim, chunk=cfg.data.chunk),
+    }
+
+
+def _require(batch: dict, key: str, why: str) -> Tensor:
+    if key not in batch:
+        raise DataError(f"batch: missing key {key!r} ({why}); build the WindowDataset with the Stage I/II sources "
+                        f"(LatentSource, SkillLabelSource) as himem.stages.stage3 does")
+    return batch[key]
+
+
+class HiMemWAM(nn.Module):
+    def __init__(self, cfg, spec: ModelSpec, submodules: dict[str, nn.Module] | None = None):
+        super().__init__()
+        self.cfg, self.spec = cfg, spec
+        self.mcfg = cfg.memory
+        self.chunk = cfg.data.chunk
+        d = cfg.policy.hidden_dim
+        subs = submodules if submodules is not None else default_submodules(cfg, spec)
+        self.encoder, self.planner, self.executor = subs["encoder"], subs["planner"], subs["executor"]
+        self.memory = GatedMemory(cfg.memory, d, spec.skill_dim, spec.latent_dim) if cfg.memory.enabled else None
+        self.action_decoder = ActionDecoder(cfg.memory, spec.latent_dim, d, spec.action_dim, cfg.data.chunk)
+        self.register_buffer("model_spec", spec.as_tensor())  # persisted: rebuild without the store
+        self._step = 0  # optimizer step (Trainer.on_step); < teacher_warmup_steps = teacher-forced memory
+
+    # ---- training-step hook -----------------------------------------------------------------------------------
+    def on_step(self, step: int) -> None:
+        self._step = int(step)
+
+    @property
+    def teacher_forcing(self) -> bool:
+        return self._step < self.mcfg.teacher_warmup_steps
+
+    # ---- pieces ------------------------------------------------------------------------------------------------
+    def _heads(self, x: Tensor, x_tilde: Tensor, c_m: Tensor, alpha_r: Tensor, obs: dict | None,
+               bank_size: Tensor) -> PassOutput:
+        """Planner, executor, decoder and write gate on memory-adapted states (B, T, D)."""
+        plan = self.planner(x_tilde, c_m, obs)
+        z_h, b_logit = plan.z_h, plan.b_logit  # (B, T, D_h), (B, T)
+        z_l = self.executor(x_tilde, z_h)  # (B, T, K, D_l)
+        act = self.action_decoder(z_l, x_tilde)  # (B, T, K, A)
+        if self.memory is not None:
+            write_logit = self.memory.write_logit(x_tilde, z_h, torch.sigmoid(b_logit))  # (B, T)
+            gamma = self.memory.candidate(x_tilde, z_h, masked_mean_pool(z_l))  # (B, T, D_m)
+        else:
+            write_logit = torch.full_like(b_logit, -torch.inf)
+            gamma = x.new_zeros(*x.shape[:2], 0)
+        written = torch.sigmoid(write_logit) > self.mcfg.write_threshold
+        return PassOutput(x=x, x_tilde=x_tilde, c_m=c_m, alpha_r=alpha_r, z_h=z_h, b_logit=b_logit, z_l=z_l, act=act,
+                          write_logit=write_logit, gamma=gamma, written=written, bank_size=bank_size)
+
+    def _pass(self, x: Tensor, obs: dict | None, bank_gamma: Tensor, bank_written: Tensor) -> PassOutput:
+        """Parallel pass: the bank at t = bank_gamma at the steps tau < t with bank_written (compressed past N_max)."""
+        r = self.memory.read_parallel(x, bank_gamma, bank_written)
+        out = self._heads(x, r.x_tilde, r.c_m, r.alpha_r, obs, r.bank_size)
+        return out
+
+    def _no_memory_pass(self, x: Tensor, obs: dict | None) -> PassOutput:
+        zeros = torch.zeros_like(x)
+        B, T = x.shape[:2]
+        return self._heads(x, x, zeros, x.new_zeros(B, T), obs,
+                           torch.zeros(B, T, dtype=torch.long, device=x.device))
+
+    def teacher_tokens(self, x: Tensor, z_h_bar: Tensor, z_l_chunk: Tensor, z_l_mask: Tensor) -> Tensor:
+        """gamma^teach = Gamma(x_t, zbar^h_t, Pool(Z^l_{t:t+K-1})) (Eq. app_teacher_token): (B, T, D_m)."""
+        return self.memory.candidate(x, z_h_bar, masked_mean_pool(z_l_chunk, z_l_mask))
+
+    # ---- batch -> targets ----------------------------------------------------------------------------------------
+    def _targets(self, batch: dict) -> dict[str, Any]:
+        K = self.chunk
+        images = _require(batch, C.OBS_IMAGES, "camera frames")
+        L = images.shape[1]
+        if L < K:
+            raise DataError(f"batch: window length {L} < chunk K={K}; use WindowDataset(length=data.window + K - 1)")
+        W = L - K + 1
+        pad = batch[C.PAD_MASK].bool()
+        act, act_mask = chunk_targets(batch[C.ACTIONS], batch[C.ACTIONS_MASK].bool() & pad, K)  # (B,W,K,A), (B,W,K)
+        zl = _require(batch, C.LATENT_L, "Stage I latents Z^l")
+        zl_chunk, zl_mask = chunk_targets(zl, batch[f"{C.LATENT_L}_mask"].bool() & pad, K)  # (B,W,K,D_l), (B,W,K)
+        step = pad[:, :W]  # (B, W) decision step inside the episode
+        return {
+            "W": W,
+            "obs": {C.OBS_IMAGES: images[:, :W], C.OBS_PROPRIO: batch[C.OBS_PROPRIO][:, :W],
+                    C.OBS_INSTRUCTION: batch[C.OBS_INSTRUCTION]},
+            "step": step,
+            "act": act, "act_mask": act_mask,
+            "zl": zl_chunk, "zl_mask": zl_mask,
+            "zh": _require(batch, C.LATENT_H, "unfolded skill targets")[:, :W],
+            "zh_mask": batch[f"{C.LATENT_H}_mask"].bool()[:, :W] & step,
+            "b": _require(batch, C.BOUNDARY, "unfolded boundary labels")[:, :W].float(),
+            "b_mask": batch[f"{C.BOUNDARY}_mask"].bool()[:, :W] & step,
+        }
+
+    def encode(self, obs: dict) -> Tensor:
+        return self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]))  # (B, T, D)
+
+    # ---- parallel training pass ---------------------------------------------------------------------------------
+    def run_parallel(self, batch: dict, teacher: bool | None = None) -> tuple[PassOutput, dict, dict[str, Tensor]]:
+        tg = self._targets(batch)
+        teacher = self.teacher_forcing if teacher is None else teacher
+        x = self.encode(tg["obs"])  # (B, W, D)
+        stats: dict[str, Tensor] = {}
+        if self.memory is None:
+            return self._no_memory_pass(x, tg["obs"]), tg, stats
+        t_written = (tg["b"] > 0.5) & tg["b_mask"]  # writes at b_bar_t = 1 (Eq. app_teacher_memory)
+        t_gamma = self.teacher_tokens(x, tg["zh"], tg["zl"], tg["zl_mask"])
+        if teacher:
+            out = self._pass(x, tg["obs"], t_gamma, t_written)
+            out.written = t_written
+            return out, tg, stats
+        # after warmup: Jacobi fixed point of (flags, tokens), then grad_unroll passes with grad
+        gamma, written = t_gamma.detach(), t_written
+        iters, converged = 0, False
+        with torch.no_grad():
+            xd = x.detach()
+            for iters in range(1, self.mcfg.fixed_point_iters + 1):
+                o = self._pass(xd, tg["obs"], gamma, written)
+                new_written = o.written & tg["step"]
+                converged = bool(torch.equal(new_written, written) and torch.equal(o.gamma, gamma))
+                gamma, written = o.gamma, new_written
+                if converged:
+                    break
+        out = None
+        for _ in range(self.mcfg.grad_unroll):
+            out = self._pass(x, tg["obs"], gamma, written)
+            out.written = out.written & tg["step"]
+            gamma, written = out.gamma, out.written
+        stats["mem/fixed_point_iters"] = torch.tensor(float(iters))
+        stats["mem/unconverged"] = torch.tensor(0.0 if converged or self.mcfg.fixed_point_iters == 0 else 1.0)
+        return out, tg, stats
+
+    def loss(self, out: PassOutput, tg: dict) -> tuple[Tensor, dict[str, Tensor]]:
+        """L_ft = L_act + alpha_h L_plan + alpha_l L_exec + alpha_b L_bd + alpha_m L_gate (Eq. app_ft_loss)."""
+        m = self.mcfg
+        l_act = self.action_decoder.loss(out.act, tg["act"], tg["act_mask"])
+        l_plan = masked_mean((out.z_h - tg["zh"]).pow(2).mean(-1), tg["zh_mask"])  # Eq. app_plan_loss
+        l_exec = masked_mean((out.z_l - tg["zl"]).pow(2).mean(-1), tg["zl_mask"])  # Eq. app_exec_loss (valid suffix)
+        bce = F.binary_cross_entropy_with_logits(out.b_logit, tg["b"], reduction="none")
+        l_bd = masked_mean(bce, tg["b_mask"])  # Eq. app_bd_loss
+        loss = l_act + m.alpha_h * l_plan + m.alpha_l * l_exec + m.alpha_b * l_bd
+        metrics = {"loss/act": l_act.detach(), "loss/plan": l_plan.detach(), "loss/exec": l_exec.detach(),
+                   "loss/bd": l_bd.detach()}
+        if self.memory is not None:
+            l_gate, gm = gate_loss(out.write_logit, out.alpha_r, tg["b"], tg["b_mask"], tg["step"], m.lambda_r, m.lambda_w)
+            loss = loss + m.alpha_m * l_gate
+            sm = tg["step"].float()
+            metrics.update(gm)
+            metrics["loss/gate"] = l_gate.detach()
+            metrics["mem/writes_per_step"] = ((out.written.float() * sm).sum() / sm.sum().clamp(min=1)).detach()
+            metrics["mem/bank_size"] = ((out.bank_size.float() * sm).sum() / sm.sum().clamp(min=1)).detach()
+            metrics["mem/alpha_r"] = ((out.alpha_r * sm).sum() / sm.sum().clamp(min=1)).detach()
+        return loss, metrics
+
+    def forward(self, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
+        out, tg, stats = self.run_parallel(batch)
+        loss, metrics = self.loss(out, tg)
+        metrics.update(stats)
+        metrics["mem/teacher"] = torch.tensor(float(self.teacher_forcing and self.memory is not None))
+        return loss, metrics
+
+    # ---- sequential (inference) -------------------------------------------------------------------------------
+    def init_state(self, batch: int, device=None) -> MemoryState | None:
+        if self.memory is None:
+            return None
+        return self.memory.init_state(batch, device=device)
+
+    def step(self, obs: dict, state: MemoryState | None, teacher: dict | None = None,
+             valid: Tensor | None = None) -> PassOutput:
+        """One decision step: obs with (B, 1, ...) tensors -> PassOutput with T = 1; writes into ``state``.
+
+        ``teacher`` (tests / the sequential reference of the parallel pass): {"zh": (B,1,D_h), "zl": (B,1,K,D_l),
+        "zl_mask": (B,1,K), "write": (B,)} writes gamma^teach where write is set instead of using alpha^w > eta.
+        ``valid`` (B,) bool: steps outside an episode (padding) never write.
+        """
+        x = self.encode(obs)  # (B, 1, D)
+        if self.memory is None:
+            return self._no_memory_pass(x, obs)
+        r = self.memory.read_step(x[:, 0], state)
+        out = self._heads(x, r.x_tilde[:, None], r.c_m[:, None], r.alpha_r[:, None], obs, r.bank_size[:, None])
+        if teacher is not None:
+            gamma = self.teacher_tokens(x, teacher["zh"], teacher["zl"], teacher["zl_mask"])[:, 0]
+            write = teacher["write"].bool()
+        else:
+            gamma, write = out.gamma[:, 0], out.written[:, 0]
+        if valid is not None:
+            write = write & valid.bool()
+        out.written = write[:, None]
+        self.memory.write_step(state, gamma, write, alpha_r=r.alpha_r, alpha_w=torch.sigmoid(out.write_logit[:, 0]))
+        return out
+
+    def run_sequential(self, batch: dict, teacher: bool | None = None) -> tuple[PassOutput, dict]:
+        """The step-by-step reference of run_parallel on the same window (a Python loop over time)."""
+        tg = self._targets(batch)
+        teacher = self.teacher_forcing if teacher is None else teacher
+        images = tg["obs"][C.OBS_IMAGES]
+        B, W = images.shape[:2]
+        state = self.init_state(B, device=images.device)
+        outs = []
+        for t in range(W):
+            obs = {C.OBS_IMAGES: images[:, t : t + 1], C.OBS_PROPRIO: tg["obs"][C.OBS_PROPRIO][:, t : t + 1],
+                   C.OBS_INSTRUCTION: tg["obs"][C.OBS_INSTRUCTION]}
+            te = None
+            if teacher and self.memory is not None:
+                te = {"zh": tg["zh"][:, t : t + 1], "zl": tg["zl"][:, t : t + 1], "zl_mask": tg["zl_mask"][:, t : t + 1],
+                      "write": (tg["b"][:, t] > 0.5) & tg["b_mask"][:, t]}
+            outs.append(self.step(obs, state, teacher=te, valid=tg["step"][:, t]))
+        return stack_outputs(outs), tg
+
+
+def stack_outputs(outs: list[PassOutput]) -> PassOutput:
+    """Concatenate T = 1 step outputs along time."""
+    def cat(get: Callable[[PassOutput], Tensor | None]) -> Tensor | None:
+        vals = [get(o) for o in outs]
+        return None if vals[0] is None else torch.cat(vals, 1)
+
+    act = ActionOutput(actions=cat(lambda o: o.act.actions), logits=cat(lambda o: o.act.logits),
+                       means=cat(lambda o: o.act.means), log_std=cat(lambda o: o.act.log_std))
+    kw = {f.name: cat(lambda o, n=f.name: getattr(o, n)) for f in fields(PassOutput) if f.name != "act"}
+    return PassOutput(act=act, **kw)

@@ -1,0 +1,298 @@
+"""The gated memory bank of HiMem-WAM (paper Eqs. memory_read_main, memory_write_main, app_mem_retrieval..app_mem_update).
+
+The bank M_t is a set of at most N_max continuous skill-level tokens. At step t:
+
+    c^m_t   = Attn(W_q x_t, W_k M_t, W_v M_t)          (zero when M_t is empty)
+    alpha^r = sigma(G_r(x_t, c^m_t))                    read gate (scalar)
+    x~_t    = x_t + alpha^r W_m c^m_t                   memory-adapted state
+    alpha^w = sigma(G_w(x~_t, z^h_t, b_t))              write gate (scalar)
+    gamma_t = Gamma_psi(x~_t, z^h_t, Pool(Z^l))         candidate token
+    M_{t+1} = U_psi(M_t, gamma_t) if write_t else M_t   (write_t = alpha^w > eta, or b_bar_t in warmup)
+
+Two ways to run it, which agree (tested):
+
+* ``step()``-style (``read_step`` / ``write_step`` on a ``MemoryState``): one step at a time, for inference.
+  Cost per step is O(N_max), independent of the episode length.
+* ``read_parallel``: all T steps of a window at once, for training. Given the candidate tokens gamma_tau and
+  write flags w_tau of every step, the bank at step t is a *function of the written prefix* tau < t, so
+  retrieval is masked attention over the T candidates (mask: tau < t, written, not evicted) plus one
+  summary slot per t.
+
+**Compression U_psi (the paper leaves it open).** Append; when a write would exceed N_max, the oldest raw
+tokens are folded into a single *summary slot* holding the running mean of every evicted token (slot 0,
+tagged with a learned ``summary_embed`` so attention can tell it apart). The bank therefore holds the
+N_max - 1 most recent tokens plus the mean of all older ones. We chose this over "merge the most similar
+adjacent pair" (MemoryVLA-style) because the result is a prefix-computable function of the written tokens:
+with n_t writes before t, e_t = n_t - (N_max - 1) tokens are evicted (when n_t > N_max) and the summary is
+mean(gamma of writes 1..e_t). The parallel pass computes it exactly with one masked matmul, so parallel and
+sequential agree to float rounding (summation order). Similar-pair merging is order dependent and would need a
+sequential scan. It is the "averaging the two oldest" candidate of PAPER-NOTES with equal weights instead of
+exponentially decaying ones, so old events are not washed out. No learned compressor: it would make the
+parallel pass a scan.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from himem.config.memory import MemoryConfig
+from himem.errors import DataError
+
+
+def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, hidden), nn.GELU(), nn.Linear(hidden, d_out))
+
+
+@dataclass
+class MemoryRead:
+    """What one read produces, per step. Shapes (B, T, ...) in the parallel pass, (B, ...) in a step."""
+
+    c_m: Tensor  # (B, T, D) retrieved context c^m_t (exactly 0 where the bank is empty)
+    alpha_r: Tensor  # (B, T) read gate in (0, 1)
+    x_tilde: Tensor  # (B, T, D) memory-adapted state x~_t
+    bank_size: Tensor  # (B, T) long: number of occupied slots of M_t (<= N_max)
+
+
+@dataclass
+class MemoryState:
+    """Per-episode memory of a batch of B parallel episodes (inference / the sequential pass).
+
+    Slot layout: ``tokens[:, :count]`` are occupied. Once anything was evicted (``evicted > 0``) slot 0 is the
+    summary (running mean of the ``evicted`` oldest tokens) and slots 1.. hold raw tokens oldest first;
+    before that all occupied slots are raw tokens, oldest first.
+    """
+
+    tokens: Tensor  # (B, N_max, D_m) slot contents
+    count: Tensor  # (B,) long: occupied slots
+    evicted: Tensor  # (B,) long: tokens folded into the summary slot (0 = no summary yet)
+    evicted_sum: Tensor  # (B, D_m) sum of the evicted tokens (the summary is evicted_sum / evicted)
+    slot_steps: Tensor  # (B, N_max) long: step t at which the slot's token was written (summary: newest folded); -1 empty
+    step: int = 0  # steps seen since reset (the t of the next read)
+    # gate logs, one entry per step (each (B,)): read gate, write gate, write decision
+    alpha_r_log: list[Tensor] = field(default_factory=list)
+    alpha_w_log: list[Tensor] = field(default_factory=list)
+    write_log: list[Tensor] = field(default_factory=list)
+
+    @classmethod
+    def empty(cls, batch: int, max_tokens: int, token_dim: int, device=None, dtype=torch.float32) -> "MemoryState":
+        return cls(
+            tokens=torch.zeros(batch, max_tokens, token_dim, device=device, dtype=dtype),
+            count=torch.zeros(batch, dtype=torch.long, device=device),
+            evicted=torch.zeros(batch, dtype=torch.long, device=device),
+            evicted_sum=torch.zeros(batch, token_dim, device=device, dtype=dtype),
+            slot_steps=torch.full((batch, max_tokens), -1, dtype=torch.long, device=device),
+        )
+
+    def reset(self) -> None:
+        """Empty the bank in place (start of a new episode)."""
+        self.tokens.zero_()
+        self.count.zero_()
+        self.evicted.zero_()
+        self.evicted_sum.zero_()
+        self.slot_steps.fill_(-1)
+        self.step = 0
+        self.alpha_r_log.clear()
+        self.alpha_w_log.clear()
+        self.write_log.clear()
+
+    @property
+    def max_tokens(self) -> int:
+        return self.tokens.shape[1]
+
+    def valid_mask(self) -> Tensor:
+        """(B, N_max) bool: occupied slots."""
+        return torch.arange(self.max_tokens, device=self.count.device)[None] < self.count[:, None]
+
+    def summary_mask(self) -> Tensor:
+        """(B, N_max) bool: the slot that holds the summary of evicted tokens (slot 0 once evicted > 0)."""
+        m = torch.zeros_like(self.slot_steps, dtype=torch.bool)
+        m[:, 0] = self.evicted > 0
+        return m
+
+
+class GatedMemory(nn.Module):
+    """Read gate, write gate, candidate-token network and retrieval attention (state lives in MemoryState)."""
+
+    def __init__(self, cfg: MemoryConfig, state_dim: int, skill_dim: int, latent_dim: int):
+        super().__init__()
+        if state_dim % cfg.heads != 0:
+            raise DataError(
+                f"memory.heads={cfg.heads} must divide the state width policy.hidden_dim={state_dim}; "
+                f"set memory.heads to a divisor of {state_dim}"
+            )
+        self.cfg = cfg
+        self.d, self.d_m, self.h = state_dim, cfg.token_dim, cfg.heads
+        self.dh = cfg.attn_dim // cfg.heads  # query/key width per head
+        self.dv = state_dim // cfg.heads  # value width per head (c^m has the width D of x_t)
+        self.q = nn.Linear(state_dim, cfg.attn_dim)  # W_q
+        self.k = nn.Linear(cfg.token_dim, cfg.attn_dim)  # W_k
+        self.v = nn.Linear(cfg.token_dim, state_dim)  # W_v
+        self.summary_embed = nn.Parameter(torch.zeros(cfg.token_dim))  # tags the summary slot
+        self.read_gate = _mlp(2 * state_dim, cfg.gate_hidden, 1)  # G_r(x_t, c^m_t)
+        self.w_m = nn.Linear(state_dim, state_dim, bias=False)  # W_m
+        self.write_gate = _mlp(state_dim + skill_dim + 1, cfg.gate_hidden, 1)  # G_w(x~_t, z^h_t, b_t)
+        self.token_net = _mlp(state_dim + skill_dim + latent_dim, cfg.gate_hidden, cfg.token_dim)  # Gamma_psi
+        # W_m starts at zero: at the start of Stage III x~ = x exactly, so the Stage-II planner/executor see the
+        # inputs they were trained on; W_m still gets gradient (alpha^r c^m dL/dx~), the rest follows.
+        nn.init.zeros_(self.w_m.weight)
+        nn.init.normal_(self.summary_embed, std=0.02)
+
+    # ---- small pieces shared by both passes --------------------------------------------------------------------
+    def _gate_read(self, x: Tensor, c_m: Tensor) -> tuple[Tensor, Tensor]:
+        alpha_r = torch.sigmoid(self.read_gate(torch.cat([x, c_m], -1)).squeeze(-1))  # (..., )
+        x_tilde = x + alpha_r.unsqueeze(-1) * self.w_m(c_m)  # c_m = 0 on an empty bank, so x~ = x there
+        return alpha_r, x_tilde
+
+    def write_logit(self, x_tilde: Tensor, z_h: Tensor, b_hat: Tensor) -> Tensor:
+        """Pre-sigmoid write gate G_w(x~_t, z^h_t, b_t): (..., D), (..., D_h), (...) -> (...)."""
+        return self.write_gate(torch.cat([x_tilde, z_h, b_hat.unsqueeze(-1)], -1)).squeeze(-1)
+
+    def candidate(self, state: Tensor, z_h: Tensor, pooled_latent: Tensor) -> Tensor:
+        """gamma = Gamma_psi(state, z^h, Pool(Z^l)): (..., D), (..., D_h), (..., D_l) -> (..., D_m)."""
+        return self.token_net(torch.cat([state, z_h, pooled_latent], -1))
+
+    # ---- parallel (training) ---------------------------------------------------------------------------------------
+    def bank_masks(self, written: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """From per-step write flags (B, T) bool, the bank of every step t as masks over the T candidates.
+
+        Returns raw (B, T, T) [t, tau]: gamma_tau sits raw in M_t; evict (B, T, T): gamma_tau is folded into M_t's
+        summary; n_evicted (B, T) long. With n_t = writes at tau < t and r_tau the write rank of tau,
+        e_t = n_t - (N_max - 1) if n_t > N_max else 0, raw = written & tau < t & r_tau >= e_t, evict = ... & r_tau < e_t.
+        """
+        B, T = written.shape
+        n_max = self.cfg.max_tokens
+        w = written.long()
+        n_before = torch.cumsum(w, 1) - w  # (B, T) writes at tau < t; also the 0-based rank of a write at tau
+        n_evicted = torch.where(n_before > n_max, n_before - (n_max - 1), torch.zeros_like(n_before))  # (B, T)
+        causal = torch.ones(T, T, dtype=torch.bool, device=written.device).tril(-1)  # [t, tau]: tau < t
+        prior = causal[None] & written[:, None, :]  # (B, T, T)
+        rank = n_before[:, None, :]  # (B, 1, T) rank of tau
+        raw = prior & (rank >= n_evicted[:, :, None])
+        evict = prior & (rank < n_evicted[:, :, None])
+        return raw, evict, n_evicted
+
+    def read_parallel(self, x: Tensor, gamma: Tensor, written: Tensor) -> MemoryRead:
+        """x (B, T, D) states, gamma (B, T, D_m) candidate tokens, written (B, T) bool -> MemoryRead over all t."""
+        B, T, _ = x.shape
+        raw, evict, n_evicted = self.bank_masks(written)  # (B,T,T), (B,T,T), (B,T)
+        summary = (evict.to(gamma.dtype) @ gamma) / n_evicted.clamp(min=1).unsqueeze(-1).to(gamma.dtype)  # (B, T, D_m)
+        has_summary = n_evicted > 0  # (B, T)
+        summary = summary + self.summary_embed
+        q = self.q(x).view(B, T, self.h, self.dh)  # (B, T, H, dh)
+        k = self.k(gamma).view(B, T, self.h, self.dh)  # (B, T, H, dh)   keys of the raw candidates (index tau)
+        v = self.v(gamma).view(B, T, self.h, self.dv)  # (B, T, H, dv)
+        ks = self.k(summary).view(B, T, self.h, self.dh)  # (B, T, H, dh)  the summary slot of step t
+        vs = self.v(summary).view(B, T, self.h, self.dv)
+        scale = 1.0 / math.sqrt(self.dh)
+        logits_raw = torch.einsum("bthd,bshd->bhts", q, k) * scale  # (B, H, T, T)
+        logits_sum = torch.einsum("bthd,bthd->bht", q, ks).unsqueeze(-1) * scale  # (B, H, T, 1)
+        logits = torch.cat([logits_raw, logits_sum], -1)  # (B, H, T, T+1)
+        mask = torch.cat([raw, has_summary.unsqueeze(-1)], -1).unsqueeze(1)  # (B, 1, T, T+1)
+        probs = torch.softmax(logits.masked_fill(~mask, torch.finfo(logits.dtype).min), -1) * mask  # 0 on empty rows
+        out = torch.einsum("bhts,bshd->bthd", probs[..., :T], v) + probs[..., T].permute(0, 2, 1).unsqueeze(-1) * vs
+        c_m = out.reshape(B, T, self.d)  # (B, T, D)
+        bank_size = raw.sum(-1) + has_summary.long()  # (B, T)
+        alpha_r, x_tilde = self._gate_read(x, c_m)
+        return MemoryRead(c_m=c_m, alpha_r=alpha_r, x_tilde=x_tilde, bank_size=bank_size)
+
+    # ---- sequential (inference) ------------------------------------------------------------------------------------
+    def init_state(self, batch: int, device=None, dtype=torch.float32) -> MemoryState:
+        return MemoryState.empty(batch, self.cfg.max_tokens, self.cfg.token_dim, device=device, dtype=dtype)
+
+    def read_step(self, x: Tensor, state: MemoryState) -> MemoryRead:
+        """x (B, D) -> MemoryRead with (B, ...) fields: retrieval from the current bank M_t (does not modify it)."""
+        B = x.shape[0]
+        if state.tokens.shape[0] != B:
+            raise DataError(f"memory state holds {state.tokens.shape[0]} episodes, got a batch of {B}; call reset/init_state")
+        n = state.max_tokens
+        valid = state.valid_mask()  # (B, N)
+        slots = state.tokens + state.summary_mask().unsqueeze(-1).to(state.tokens.dtype) * self.summary_embed
+        q = self.q(x).view(B, self.h, self.dh)  # (B, H, dh)
+        k = self.k(slots).view(B, n, self.h, self.dh)  # (B, N, H, dh)
+        v = self.v(slots).view(B, n, self.h, self.dv)  # (B, N, H, dv)
+        logits = torch.einsum("bhd,bnhd->bhn", q, k) / math.sqrt(self.dh)  # (B, H, N)
+        m = valid.unsqueeze(1)  # (B, 1, N)
+        probs = torch.softmax(logits.masked_fill(~m, torch.finfo(logits.dtype).min), -1) * m
+        c_m = torch.einsum("bhn,bnhd->bhd", probs, v).reshape(B, self.d)  # (B, D)
+        alpha_r, x_tilde = self._gate_read(x, c_m)
+        return MemoryRead(c_m=c_m, alpha_r=alpha_r, x_tilde=x_tilde, bank_size=state.count.clone())
+
+    @torch.no_grad()
+    def write_step(self, state: MemoryState, gamma: Tensor, write: Tensor, alpha_r: Tensor | None = None,
+                   alpha_w: Tensor | None = None) -> MemoryState:
+        """U_psi: append gamma (B, D_m) where write (B,) is True; fold the oldest raw tokens past N_max. Advances step."""
+        tokens, n = state.tokens, state.max_tokens
+        write = write.to(torch.bool)
+        gamma = gamma.to(tokens.dtype)
+        t = state.step
+        idx = torch.arange(n, device=tokens.device)[None]  # (1, N)
+        # append into the first free slot
+        append = write & (state.count < n)  # (B,)
+        at = (idx == state.count[:, None]) & append[:, None]  # (B, N)
+        new_tokens = torch.where(at.unsqueeze(-1), gamma[:, None], tokens)
+        new_steps = torch.where(at, torch.full_like(state.slot_steps, t), state.slot_steps)
+        # overflow: raws' = raws + [gamma]; keep the newest N-1 raws, fold the others into the summary
+        overflow = write & (state.count == n)
+        first = state.evicted == 0  # slot 0 is still raw
+        r0 = torch.cat([tokens, gamma[:, None]], 1)  # (B, N+1) raws' when there is no summary yet
+        r1 = torch.cat([tokens[:, 1:], gamma[:, None], torch.zeros_like(gamma[:, None])], 1)  # (B, N+1) with a summary
+        s0 = torch.cat([state.slot_steps, torch.full_like(state.slot_steps[:, :1], t)], 1)
+        s1 = torch.cat([state.slot_steps[:, 1:], torch.full_like(state.slot_steps[:, :1], t),
+                        torch.full_like(state.slot_steps[:, :1], -1)], 1)
+        raws = torch.where(first[:, None, None], r0, r1)
+        steps = torch.where(first[:, None], s0, s1)
+        n_fold = torch.where(first, 2, 1)  # (B,)
+        fold = torch.arange(n + 1, device=tokens.device)[None] < n_fold[:, None]  # (B, N+1)
+        ev_sum = state.evicted_sum + (raws * fold.unsqueeze(-1).to(raws.dtype)).sum(1)
+        ev = state.evicted + n_fold
+        kept = torch.where(first[:, None, None], r0[:, 2:], r1[:, 1:n])  # (B, N-1, D_m)
+        kept_steps = torch.where(first[:, None], s0[:, 2:], s1[:, 1:n])
+        newest_folded = torch.gather(steps, 1, (n_fold - 1)[:, None])  # (B, 1)
+        over_tokens = torch.cat([(ev_sum / ev.unsqueeze(-1).to(ev_sum.dtype))[:, None], kept], 1)
+        over_steps = torch.cat([newest_folded, kept_steps], 1)
+        state.tokens = torch.where(overflow[:, None, None], over_tokens, new_tokens)
+        state.slot_steps = torch.where(overflow[:, None], over_steps, new_steps)
+        state.evicted_sum = torch.where(overflow[:, None], ev_sum, state.evicted_sum)
+        state.evicted = torch.where(overflow, ev, state.evicted)
+        state.count = state.count + append.long()
+        state.step = t + 1
+        if alpha_r is not None:
+            state.alpha_r_log.append(alpha_r.detach().float().cpu())
+        if alpha_w is not None:
+            state.alpha_w_log.append(alpha_w.detach().float().cpu())
+        state.write_log.append(write.detach().cpu())
+        return state
+
+
+def masked_mean_pool(z: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Pool(Z^l): mean over the chunk axis of z (..., K, D_l) over valid positions mask (..., K) -> (..., D_l).
+
+    We pool by the mean (PAPER-NOTES "two poolings": mean or attention pooling); a chunk with no valid position
+    pools to 0.
+    """
+    if mask is None:
+        return z.mean(-2)
+    m = mask.to(z.dtype).unsqueeze(-1)
+    return (z * m).sum(-2) / m.sum(-2).clamp(min=1.0)
+
+
+def gate_loss(write_logit: Tensor, alpha_r: Tensor, boundary: Tensor, bce_mask: Tensor, step_mask: Tensor,
+              lambda_r: float, lambda_w: float) -> tuple[Tensor, dict[str, Tensor]]:
+    """L_gate (Eq. app_gate_loss) = mean_t [BCE(alpha^w_t, b_bar_t) + lambda_r |alpha^r_t| + lambda_w |alpha^w_t|].
+
+    write_logit, alpha_r, boundary: (B, T); bce_mask (B, T) bool: b_bar_t labelled; step_mask (B, T) bool: step inside
+    the episode (the L1 terms are averaged over these). Both gates are sigmoids, so |alpha| = alpha. Empty masks give 0.
+    """
+    alpha_w = torch.sigmoid(write_logit)
+    bm, sm = bce_mask.to(write_logit.dtype), step_mask.to(write_logit.dtype)
+    bce = (F.binary_cross_entropy_with_logits(write_logit, boundary.to(write_logit.dtype), reduction="none") * bm).sum()
+    bce = bce / bm.sum().clamp(min=1.0)
+    l1_r = (alpha_r.abs() * sm).sum() / sm.sum().clamp(min=1.0)
+    l1_w = (alpha_w.abs() * sm).sum() / sm.sum().clamp(min=1.0)
+    loss = bce + lambda_r * l1_r + lambda_w * l1_w
+    return loss, {"gate/bce": bce.detach(), "gate/l1_read": l1_r.detach(), "gate/l1_write": l1_w.detach()}

@@ -1,0 +1,77 @@
+"""Small convolutional image encoder shared by the Stage-I tokenizer and the Stage-II observation encoder.
+
+``ConvEncoder(in_ch, widths, out_dim, image_size)`` maps (N, in_ch, H, W) -> (N, out_dim). Each entry of
+``widths`` is one stride-2 stage (3x3 conv, GroupNorm, SiLU, then a 3x3 residual conv), so the final
+feature map is (N, widths[-1], H / 2^len(widths), W / 2^len(widths)). The map is flattened (not
+average-pooled) before the output projection: *where* something is in the frame matters for motion,
+and global pooling would throw that away. ``feature_map(x)`` returns the map itself for decoders that
+need spatial features (the Stage-I flow decoder).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from himem.errors import ConfigError, DataError
+
+
+def _groups(ch: int) -> int:
+    for g in (8, 4, 2):
+        if ch % g == 0:
+            return g
+    return 1
+
+
+class _Stage(nn.Module):
+    """Stride-2 downsampling conv followed by one residual 3x3 conv block."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.down = nn.Sequential(nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(_groups(cout), cout), nn.SiLU())
+        self.res = nn.Sequential(nn.Conv2d(cout, cout, 3, padding=1), nn.GroupNorm(_groups(cout), cout), nn.SiLU())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.down(x)  # (N, cout, H/2, W/2)
+        return x + self.res(x)
+
+
+class ConvEncoder(nn.Module):
+    """(N, in_ch, H, W) -> (N, out_dim); H = W = image_size."""
+
+    def __init__(self, in_ch: int, widths: list[int], out_dim: int, image_size: int):
+        super().__init__()
+        widths = list(widths)
+        if in_ch < 1:
+            raise ConfigError(f"ConvEncoder.in_ch: expected >= 1, got {in_ch}")
+        if not widths or any(w < 1 for w in widths):
+            raise ConfigError(f"ConvEncoder.widths: expected a non-empty list of positive ints, got {widths}")
+        if out_dim < 1:
+            raise ConfigError(f"ConvEncoder.out_dim: expected >= 1, got {out_dim}")
+        down = 2 ** len(widths)
+        if image_size % down != 0:
+            raise ConfigError(
+                f"ConvEncoder: image_size {image_size} is not divisible by 2^len(widths) = {down}; "
+                f"use an image size that is a multiple of {down} or fewer widths"
+            )
+        self.in_ch, self.image_size, self.out_dim = in_ch, image_size, out_dim
+        self.map_size = image_size // down  # side of the final feature map
+        self.map_channels = widths[-1]
+        chans = [in_ch] + widths
+        self.stages = nn.Sequential(*[_Stage(a, b) for a, b in zip(chans[:-1], chans[1:])])
+        self.proj = nn.Sequential(nn.Flatten(), nn.Linear(widths[-1] * self.map_size**2, out_dim), nn.LayerNorm(out_dim))
+
+    def _check(self, x: torch.Tensor) -> None:
+        if x.ndim != 4 or x.shape[1] != self.in_ch or x.shape[-2:] != (self.image_size, self.image_size):
+            raise DataError(
+                f"ConvEncoder: expected input (N, {self.in_ch}, {self.image_size}, {self.image_size}), got {tuple(x.shape)}; "
+                "resize frames to the configured image size (data.image_size)"
+            )
+
+    def feature_map(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, in_ch, S, S) -> (N, widths[-1], S / 2^L, S / 2^L)."""
+        self._check(x)
+        return self.stages(x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.feature_map(x))  # (N, out_dim)

@@ -1,0 +1,131 @@
+"""Checkpoints: safetensors weights + JSON config + normalization stats + optimizer and RNG state.
+
+A checkpoint is a directory written under a temporary name and renamed into place, so a killed
+run never leaves a half checkpoint where a reader (or ``--resume``) would find it::
+
+    RUN_DIR/checkpoints/step_000100/
+        model.safetensors       model weights (no pickles anywhere)
+        config.json             the full experiment config (+ himem version, stage, step)
+        norm_stats.json         normalization statistics the model was trained with
+        optimizer.safetensors   optimizer tensors, keyed by parameter name
+        rng.safetensors         torch RNG states
+        train_state.json        step, data position, optimizer hyper-parameters, numpy/python RNG
+        <artifact>.safetensors  extra weights (e.g. Stage I's frozen flow decoder)
+    RUN_DIR/checkpoints/LATEST  name of the newest complete checkpoint
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from himem.data.store import atomic_write_text
+from himem.errors import DataError
+
+CKPT_DIR = "checkpoints"
+LATEST = "LATEST"
+
+
+def save_safetensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
+    """Atomic safetensors write (tensors are copied to contiguous CPU memory first)."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    save_file({k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}, str(tmp), metadata=metadata)
+    os.replace(tmp, path)
+
+
+def load_safetensors(path: str | os.PathLike, device: str = "cpu") -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"checkpoint file {path} does not exist; train the stage that produces it first")
+    try:
+        return load_file(str(path), device=device)
+    except Exception as e:
+        raise DataError(f"checkpoint file {path} is corrupt ({type(e).__name__}: {e}); delete it and retrain or resume from an older checkpoint") from None
+
+
+def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
+    """Newest complete checkpoint of a run directory (or None)."""
+    d = Path(run_dir) / CKPT_DIR
+    p = d / LATEST
+    if p.exists():
+        c = d / p.read_text().strip()
+        if (c / "train_state.json").exists():
+            return c
+    cands = sorted(x for x in d.glob("step_*") if (x / "train_state.json").exists()) if d.exists() else []
+    return cands[-1] if cands else None
+
+
+def resolve_checkpoint(path: str | os.PathLike) -> Path:
+    """Accept a checkpoint dir or a run dir (newest checkpoint); clear error otherwise."""
+    path = Path(path)
+    if (path / "model.safetensors").exists():
+        return path
+    c = latest_checkpoint(path)
+    if c is None:
+        raise DataError(f"{path}: no checkpoint found (expected model.safetensors or {CKPT_DIR}/step_*); train it first or pass a checkpoint directory")
+    return c
+
+
+def load_checkpoint(ckpt_dir: str | os.PathLike, device: str = "cpu") -> tuple[dict[str, torch.Tensor], dict[str, Any], dict[str, Any] | None]:
+    """(model state_dict, config dict, norm stats or None) of a checkpoint or run directory."""
+    c = resolve_checkpoint(ckpt_dir)
+    state = load_safetensors(c / "model.safetensors", device)
+    try:
+        config = json.loads((c / "config.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DataError(f"checkpoint {c}: config.json missing or corrupt ({e}); the checkpoint is incomplete") from None
+    stats_p = c / "norm_stats.json"
+    stats = json.loads(stats_p.read_text()) if stats_p.exists() else None
+    return state, config, stats
+
+
+def write_checkpoint(
+    run_dir: Path,
+    step: int,
+    model_state: dict[str, torch.Tensor],
+    config: dict[str, Any],
+    norm_stats: dict[str, Any] | None,
+    optim_tensors: dict[str, torch.Tensor],
+    rng_tensors: dict[str, torch.Tensor],
+    train_state: dict[str, Any],
+    artifacts: dict[str, dict[str, torch.Tensor]] | None = None,
+    keep_last: int = 2,
+) -> Path:
+    d = Path(run_dir) / CKPT_DIR
+    d.mkdir(parents=True, exist_ok=True)
+    name = f"step_{step:06d}"
+    tmp = d / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        save_safetensors(tmp / "model.safetensors", model_state)
+        save_safetensors(tmp / "optimizer.safetensors", optim_tensors)
+        save_safetensors(tmp / "rng.safetensors", rng_tensors)
+        for k, v in (artifacts or {}).items():
+            save_safetensors(tmp / f"{k}.safetensors", v)
+        (tmp / "config.json").write_text(json.dumps(config, indent=2))
+        (tmp / "norm_stats.json").write_text(json.dumps(norm_stats))
+        (tmp / "train_state.json").write_text(json.dumps(train_state, indent=2))
+        final = d / name
+        if final.exists():
+            shutil.rmtree(final)
+        os.rename(tmp, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    atomic_write_text(d / LATEST, name)
+    olds = sorted(x for x in d.glob("step_*") if x.name != name)
+    for x in olds[: max(0, len(olds) - (keep_last - 1))]:
+        shutil.rmtree(x, ignore_errors=True)
+    return final
