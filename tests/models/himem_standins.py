@@ -6,6 +6,7 @@ The stand-ins are per step (no mixing over time), as the contract requires of th
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -60,9 +61,7 @@ class StandInExecutor(nn.Module):
 
 def tiny_cfg(**memory_overrides):
     cfg = get_preset("tiny")
-    for k, v in memory_overrides.items():
-        setattr(cfg.memory, k, v)
-    cfg.memory.__post_init__()
+    cfg.memory = dataclasses.replace(cfg.memory, **memory_overrides)  # never mutate the shared preset section
     return cfg
 
 

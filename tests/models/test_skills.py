@@ -168,9 +168,9 @@ def test_gradient_reaches_wq_and_wk_of_every_stage():
         assert st.w_q.weight.grad is not None and st.w_q.weight.grad.abs().sum() > 0
         assert st.w_k.weight.grad is not None and st.w_k.weight.grad.abs().sum() > 0
         assert st.w_pool.weight.grad.abs().sum() > 0
-    # the STE multiplier is exactly 1 in the forward pass
+    # the straight-through target has exactly the hard value in the forward pass
     o = m.chunk(z, torch.ones(3, 24, dtype=torch.bool))
-    assert torch.allclose(o.ste, torch.ones_like(o.ste))
+    assert torch.allclose(o.z_h_bar_ste, o.unfold.z_h_bar, atol=1e-6)
 
 
 @pytest.mark.parametrize("form", ["ste", "hnet"])

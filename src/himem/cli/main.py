@@ -53,12 +53,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name = argv[0]
     if name not in cmds:
+        if name in COMMANDS:
+            print(f"himem: command {name!r} is not available in this version yet", file=sys.stderr)
+            return 2
         print(f"himem: unknown command {name!r}{closest(name, list(cmds))}; commands: {', '.join(cmds)}", file=sys.stderr)
         return 2
     mod = importlib.import_module(cmds[name][0])
     p = argparse.ArgumentParser(prog=f"himem {name}", description=getattr(mod, "HELP", cmds[name][1]))
     mod.add_arguments(p)
     args, unknown = p.parse_known_args(argv[1:])
+    try:
+        if getattr(mod, "CONFIG_OVERRIDES", False):
+            from himem.cli.common import split_override_flags
+
+            args.extra_overrides, unknown = split_override_flags(unknown)
+    except HimemError as e:
+        print(f"himem {name}: error: {e}", file=sys.stderr)
+        return 2
     if unknown:
         flags = [s for a in p._actions for s in a.option_strings]
         u = unknown[0]

@@ -16,7 +16,8 @@ class SkillConfig:
     encoder_kernel: int = 3  # causal temporal conv kernel inside E_s (1 = strictly per token, as Eq. app_boundary_score writes it)
     thresholds: list[float] = field(default_factory=lambda: [0.5, 0.5])  # delta_s: r_i >= delta_s starts a segment (Eq. app_skill_boundary)
     ratios: list[float] = field(default_factory=lambda: [0.25, 0.35])  # rho_s: target fraction of boundary tokens per stage (Eq. app_ratio_loss)
-    ratio_form: Literal["ste", "hnet"] = "ste"  # "ste": (hard_frac + soft_mean - sg(soft_mean) - rho)^2; "hnet": H-Net's load-balancing form with N = 1/rho
+    ratio_form: Literal["ste", "hnet"] = "ste"  # "ste": (F - rho)^2, F = hard fraction with the gradient of mean sigmoid((r - delta)/tau); "hnet": H-Net's load balancing, N = 1/rho
+    ratio_temperature: float = 0.1  # tau of the "ste" surrogate sigmoid((r - delta)/tau): smaller = gradient only near the threshold
     predictor_hidden: int = 128  # width of the next-latent predictor P_omega(z^l_t, zbar^h_t)
     lambda_motion: float = 0.5  # lambda_m: weight of the motion loss through the frozen flow decoder (Eq. app_motion_loss)
     lambda_ratio: float = 2.0  # lambda_r: weight of the ratio loss
@@ -38,6 +39,7 @@ class SkillConfig:
         check(all(0.0 < t < 1.0 for t in self.thresholds), f"{w}.thresholds", f"delta_s must be in (0, 1) (r_i lies in [0, 1]), got {list(self.thresholds)}")
         check(all(0.0 < r < 1.0 for r in self.ratios), f"{w}.ratios", f"rho_s must be in (0, 1), got {list(self.ratios)}")
         check(self.ratio_form in ("ste", "hnet"), f"{w}.ratio_form", f"expected 'ste' or 'hnet', got {self.ratio_form!r}")
+        check(self.ratio_temperature > 0, f"{w}.ratio_temperature", f"expected > 0, got {self.ratio_temperature}")
         check(self.encoder_layers >= 0, f"{w}.encoder_layers", f"expected >= 0, got {self.encoder_layers}")
         check(self.encoder_kernel >= 1, f"{w}.encoder_kernel", f"expected >= 1, got {self.encoder_kernel}")
         check(self.predictor_hidden >= 1, f"{w}.predictor_hidden", f"expected >= 1, got {self.predictor_hidden}")

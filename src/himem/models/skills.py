@@ -15,16 +15,21 @@ sums, argsort for the ordered boundary positions); there is no Python loop over 
 Unfolding (A.4): psi_0(i) = i, psi_{s+1}(j) = psi_s(i_j); bbar_t = [t in psi_H], kappa_t = cumsum bbar,
 zbar^h_t = z^h_{kappa_t}.
 
-**Gradient through the hard boundaries (decision, after H-Net's dc.py).** b_i = [r_i >= delta] has no
-gradient. We use a straight-through estimator, the way H-Net does for its residual: every unfolded
-skill target zbar^h_t that the next-latent predictor reads is multiplied by prod_s STE(c^(s)_t), where
-c^(s)_t is the probability of the decision taken for the stage-s token that holds step t (r if it is
-a boundary, 1 - r if not) and STE(x) = 1 + x - sg(x) is 1 in the forward pass and passes the gradient
-straight to x. So L_next and L_motion reach W_q, W_k and E_s through the boundary probabilities. The
-ratio loss (Eq. app_ratio_loss) is written on the hard fraction; we keep its value and give it the
-gradient of the mean soft probability (``ratio_form="ste"``: (F - rho)^2 with F = hard + soft - sg(soft)),
-or use H-Net's load-balancing form on the hard fraction and the soft mean (``ratio_form="hnet"``).
-We do not use H-Net's EMA dechunk: our targets zbar^h are piecewise constant by definition (A.4).
+**Gradient through the hard boundaries (decision).** b_i = [r_i >= delta] has no gradient. We use a
+straight-through estimator whose backward pass is a soft relaxation of the pooling (as H-Net pairs
+its STE with a smooth, probability-weighted dechunk): the forward pass uses exactly the hard
+segments of Eq. app_skill_chunk, and the backward pass differentiates ``soft_segment_pool``, in
+which token t pools token i with weight proportional to exp(w^T h_i) * P(i, t in one segment),
+P = prod_k (1 - r_k) over the boundaries between them. As r -> {0, 1} the soft pool equals the hard
+one, so value and gradient describe the same operator. Every pooled token that goes up a stage, and
+every unfolded zbar^h_t the next-latent predictor reads, is ``sg(hard) + soft - sg(soft)``; L_next
+and L_motion thereby reach W_q, W_k and E_s through r. (We tried H-Net's other STE, multiplying by
+STE(selected probability); on piecewise-constant toy latents it gave the routers almost no useful
+signal and the ratio loss alone drifted the boundaries off the regime changes.) The ratio loss
+(Eq. app_ratio_loss) is written on the hard fraction; we keep its value and give it the gradient of
+the mean soft probability (``ratio_form="ste"``: (F - rho)^2, F = hard + g - sg(g), g the mean of sigmoid((r - delta)/tau), a
+surrogate of the step), or use
+H-Net's load-balancing form on the hard fraction and the soft mean (``ratio_form="hnet"``).
 
 Information flow note: attention pooling sees the whole segment, so zbar^h_t summarizes the motion
 of the skill that step t belongs to, future steps of that segment included. That is what Stage II
@@ -51,11 +56,6 @@ MOTION_FLOW = "motion.flow"  # (B, M, V, 2, H, W) float: Phi_{t+1} (normalized b
 MOTION_MASK = "motion.mask"  # (B, M) bool: the sample is real (episodes shorter than 3 transitions have none)
 
 
-def ste_ones(x: Tensor) -> Tensor:
-    """Straight-through estimator: 1 in the forward pass, d/dx = 1 in the backward pass."""
-    return 1.0 + x - x.detach()
-
-
 # ---- typed outputs --------------------------------------------------------------------------------
 @dataclass
 class RoutingOutput:
@@ -78,7 +78,9 @@ class StageOutput:
     h: Tensor  # (B, L, D) encoded tokens h^(s)
     mask: Tensor  # (B, L) bool valid tokens of this stage
     routing: RoutingOutput
-    chunk: ChunkOutput
+    chunk: ChunkOutput  # hard segments; chunk.tokens is the straight-through version (value = hard pooling)
+    soft: Tensor  # (B, L, D) soft pooled value at every token (``soft_segment_pool``), for the backward pass
+    prefix: Tensor  # (B, L, D) causal prefix pooling (tokens of t's segment up to t): hard value, soft gradient
 
 
 @dataclass
@@ -96,7 +98,8 @@ class HierarchyOutput:
     z_h: Tensor  # (B, S, D_h) final-stage skill latents Z^h = Z^(H)
     z_h_mask: Tensor  # (B, S) bool
     unfold: UnfoldOutput
-    ste: Tensor  # (B, T) the straight-through multiplier prod_s STE(c^(s)_t) (value 1)
+    z_h_bar_ste: Tensor  # (B, T, D_h) zbar^h with the straight-through gradient (value == unfold.z_h_bar)
+    z_h_prefix: Tensor  # (B, T, D_h) the final-stage token of t's segment pooled over its tokens up to t (what P_omega reads)
 
 
 # ---- routing, pooling, unfolding as plain functions -----------------------------------------------
@@ -165,19 +168,22 @@ def segment_pool(h: Tensor, scores: Tensor, boundary_mask: Tensor, mask: Tensor)
     )
 
 
-def soft_segment_pool(h: Tensor, scores: Tensor, r: Tensor, mask: Tensor, eps: float = 1e-4) -> Tensor:
+def soft_segment_pool(h: Tensor, scores: Tensor, r: Tensor, mask: Tensor, eps: float = 1e-4, causal: bool = False) -> Tensor:
     """Soft relaxation of attention pooling, unfolded per token: (B, L, D) -> (B, L, D).
 
     Token t attends to token i with logit w^T h_i + log P(i and t share a segment), where
     P(same) = prod_{k between, k > min(i, t)} (1 - r_k) treats r_k as independent boundary
     probabilities: log P = -|c_t - c_i| with c = cumsum log(1 - r). With r in {0, 1} this is exactly the
     hard pooled token of t's segment (Eq. app_skill_chunk); in between it is differentiable in r.
-    Cost O(L^2) per row (one (B, L, L) weight matrix).
+    ``causal=True`` pools only tokens i <= t (the segment's prefix up to t). Cost O(L^2) per row.
     """
     p = r.clamp(eps, 1.0 - eps)
     c = torch.cumsum(torch.log1p(-p) * mask, dim=1)  # (B, L), non-increasing
     logits = -(c[:, :, None] - c[:, None, :]).abs() + scores[:, None, :]  # (B, L_t, L_i)
     pair = mask[:, :, None] & mask[:, None, :]
+    if causal:
+        L = mask.shape[1]
+        pair = pair & torch.ones(L, L, dtype=torch.bool, device=mask.device).tril()[None]
     logits = logits.masked_fill(~pair, float("-inf"))
     logits = torch.where(mask[:, :, None], logits, torch.zeros_like(logits))  # padded rows: finite, dropped below
     w = torch.softmax(logits, dim=-1)  # (B, L, L)
@@ -220,15 +226,23 @@ def unfold_boundaries(boundaries: list[Tensor], z_h: Tensor, mask0: Tensor) -> U
     return unfold(starts, masks, z_h, mask0)
 
 
-def ratio_loss(r: Tensor, b: Tensor, mask: Tensor, rho: float, form: str = "ste") -> tuple[Tensor, Tensor]:
-    """Ratio loss of one stage and the hard boundary fraction. r, b, mask (B, L)."""
+def ratio_loss(r: Tensor, b: Tensor, mask: Tensor, rho: float, form: str = "ste", threshold: float = 0.5,
+               temperature: float = 0.1) -> tuple[Tensor, Tensor]:
+    """Ratio loss of one stage and the hard boundary fraction. r, b, mask (B, L).
+
+    "ste": (F - rho)^2 where F has the value of the hard fraction (Eq. app_ratio_loss) and the gradient of
+    mean sigmoid((r - delta) / temperature), a smooth surrogate of the step [r >= delta]: the tokens
+    near the threshold move most, so the rate changes without shifting every score.
+    "hnet": H-Net's load-balancing form on the hard fraction and the mean soft probability, N = 1/rho.
+    """
     n = mask.sum().clamp_min(1)
     hard = (b & mask).sum() / n  # no gradient
-    soft = (r * mask).sum() / n  # mean soft probability, differentiable
     if form == "ste":
-        frac = hard + soft - soft.detach()  # value = the hard fraction of Eq. app_ratio_loss, gradient of the soft mean
+        surrogate = (torch.sigmoid((r - threshold) / temperature) * mask).sum() / n
+        frac = hard + surrogate - surrogate.detach()
         loss = (frac - rho) ** 2
-    else:  # H-Net load balancing with N = 1/rho: minimized at hard = soft = rho
+    else:
+        soft = (r * mask).sum() / n  # mean soft probability, differentiable
         N = 1.0 / rho
         loss = ((1 - hard) * (1 - soft) + hard * soft * (N - 1)) * N / (N - 1)
     return loss, hard.detach()
@@ -306,8 +320,17 @@ class ChunkStage(nn.Module):
         h = self.encoder(z, mask)  # (B, L, D)
         r = boundary_scores(self.w_q(h), self.w_k(h), mask)  # (B, L)
         routing = route(r, mask, self.threshold)
-        chunk = segment_pool(h, self.w_pool(h).squeeze(-1), routing.boundary_mask, mask)
-        return StageOutput(h=h, mask=mask, routing=routing, chunk=chunk)
+        scores = self.w_pool(h).squeeze(-1)  # (B, L) w_s^T h_i
+        chunk = segment_pool(h, scores, routing.boundary_mask, mask)
+        soft = soft_segment_pool(h, scores, r, mask)  # (B, L, D)
+        soft_at = torch.gather(soft, 1, chunk.starts[..., None].expand(-1, -1, soft.shape[-1]))  # (B, S, D)
+        st = (chunk.tokens.detach() + soft_at - soft_at.detach()) * chunk.mask[..., None]  # value: hard pooling
+        chunk = ChunkOutput(tokens=st, mask=chunk.mask, segment_id=chunk.segment_id, weights=chunk.weights, starts=chunk.starts)
+        soft_pre = soft_segment_pool(h, scores, r, mask, causal=True)
+        with torch.no_grad():  # hard r in {0, 1}: the exact prefix pool (cross-segment weights < 1e-6)
+            hard_pre = soft_segment_pool(h, scores, routing.boundary_mask.float(), mask, eps=1e-7, causal=True)
+        prefix = hard_pre + soft_pre - soft_pre.detach()
+        return StageOutput(h=h, mask=mask, routing=routing, chunk=chunk, soft=soft, prefix=prefix)
 
 
 class SkillHierarchy(nn.Module):
@@ -327,16 +350,16 @@ class SkillHierarchy(nn.Module):
             outs.append(o)
             x, m = o.chunk.tokens, o.chunk.mask  # Z^(s+1) and its mask
         unf = unfold([o.chunk.starts for o in outs], [o.chunk.mask for o in outs], x, mask)
-        # straight-through multiplier: decision probability of the stage-s token holding each step t
-        ste = torch.ones_like(mask, dtype=z.dtype)
-        for s, o in enumerate(outs):
-            if s == 0:
-                tok = torch.arange(mask.shape[1], device=z.device)[None, :].expand_as(mask)
-            else:
-                tok = (torch.cumsum(unf.stage_boundaries[:, s - 1].long(), 1) - 1).clamp(min=0)
-            sel = torch.gather(o.routing.selected_prob, 1, tok)
-            ste = ste * torch.where(mask, ste_ones(sel), torch.ones_like(sel))
-        return HierarchyOutput(stages=outs, z_h=x, z_h_mask=m, unfold=unf, ste=ste)
+        # straight-through zbar^h: hard value, gradient of the last stage's soft pool at the token holding t
+        last = outs[-1]
+        if len(outs) == 1:
+            tok = torch.arange(mask.shape[1], device=z.device)[None, :].expand_as(mask)
+        else:
+            tok = (torch.cumsum(unf.stage_boundaries[:, -2].long(), 1) - 1).clamp(min=0)  # stage-(H-1) token of step t
+        soft_t = torch.gather(last.soft, 1, tok[..., None].expand(-1, -1, last.soft.shape[-1])) * mask[..., None]
+        zbar_ste = unf.z_h_bar.detach() + soft_t - soft_t.detach()
+        prefix_t = torch.gather(last.prefix, 1, tok[..., None].expand(-1, -1, last.prefix.shape[-1])) * mask[..., None]
+        return HierarchyOutput(stages=outs, z_h=x, z_h_mask=m, unfold=unf, z_h_bar_ste=zbar_ste, z_h_prefix=prefix_t)
 
 
 class SkillDiscovery(nn.Module):
@@ -387,7 +410,7 @@ class SkillDiscovery(nn.Module):
                             "tokenizer.latent_dim must match the extracted latents (re-run himem extract-latents)")
         zn = self.standardize(z) * mask[..., None]
         out = self.hierarchy(zn, mask)
-        zbar = out.unfold.z_h_bar * out.ste[..., None]  # (B, L, D_h), STE carries gradient to the routers
+        zbar = out.z_h_prefix  # (B, L, D_h) causal prefix of t's skill token (see the module notes); STE gradient reaches the routers
 
         # L_next: predict z^l_{t+1} from (z^l_t, zbar^h_t) for t = 1 .. T-2
         pred = self.predictor(torch.cat([zn[:, :-1], zbar[:, :-1]], dim=-1))  # (B, L-1, D_l) standardized
@@ -401,7 +424,8 @@ class SkillDiscovery(nn.Module):
         metrics: dict[str, float] = {}
         stage_mod = self.hierarchy.stages
         for s, o in enumerate(out.stages):
-            lr_s, frac = ratio_loss(o.routing.boundary_prob, o.routing.boundary_mask, o.mask, self.cfg.ratios[s], self.cfg.ratio_form)
+            lr_s, frac = ratio_loss(o.routing.boundary_prob, o.routing.boundary_mask, o.mask, self.cfg.ratios[s], self.cfg.ratio_form,
+                                    self.cfg.thresholds[s], self.cfg.ratio_temperature)
             l_ratio = l_ratio + lr_s
             target = torch.gather(o.chunk.tokens, 1, o.chunk.segment_id.clamp(min=0)[..., None].expand(-1, -1, o.h.shape[-1]))
             diff = ((stage_mod[s].r_proj(o.h) - target) ** 2).mean(-1)  # (B, L_s), per-dimension mean of ||R_s h - z_j||^2

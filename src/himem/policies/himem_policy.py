@@ -1,0 +1,185 @@
+"""HiMemPolicy: the deployed HiMem-WAM, the causal procedure of Appendix A.7, one observation at a time.
+
+Each call to ``select_action(obs)`` (one environment step t) does:
+
+1. obs dict -> model tensors with the functions the sampler uses (``himem.data.transforms``, ``Normalizer``);
+2. x_t = E(o_t, p_t, l); read c^m_t from the bank M_t; x~_t = x_t + alpha^r W_m c^m_t;
+3. planner -> z^h_t, b_t; executor -> Z^l_{t:t+K-1}; decoder -> a_{t:t+K-1};
+4. write gamma_t into the bank if alpha^w_t > eta;
+5. return an action from the chunk queue (or the temporal ensemble).
+
+No optical flow and no future frame is used anywhere. The bank is bounded by N_max, so per-step cost does not
+grow with the episode length.
+
+**Memory update rate.** Training treats every step as a decision step (the bank can change at every t), so by
+default (``update_memory="every_step"``) the model runs at every environment step to keep the bank exactly as in
+training, and the action queue only decides *which* predicted chunk the actions come from (the chunk predicted
+when the queue ran empty; ``n_action_steps`` actions of it are executed). ``update_memory="on_query"`` runs the
+model only when the queue is empty (n_action_steps times cheaper, but the bank then sees only the query steps,
+which differs from training). ``temporal_ensemble=m`` (ACT) predicts a chunk every step and executes the
+exp(-m i)-weighted average of all chunks' predictions for the current step (i = 0 is the oldest prediction).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from himem import constants as C
+from himem.errors import ConfigError, DataError
+
+
+def _config_from_dict(d: dict):
+    from himem.config import HiMemConfig, from_dict
+
+    return from_dict(HiMemConfig, {k: v for k, v in d.items() if not k.startswith("_")})  # "_checkpoint" metadata
+
+
+class HiMemPolicy:
+    """Implements ``himem.policies.base.Policy`` (reset, select_action) plus predict_action_chunk."""
+
+    def __init__(self, model, cfg, norm_stats: dict | None, n_action_steps: int | None = None,
+                 temporal_ensemble: float | None = None, update_memory: str = "every_step", device: str = "cpu",
+                 seed: int = 0):
+        from himem.data.normalize import Normalizer
+
+        K = cfg.data.chunk
+        n_action_steps = K if n_action_steps is None else int(n_action_steps)
+        if not 1 <= n_action_steps <= K:
+            raise ConfigError(f"n_action_steps: expected 1..K={K} (the chunk length), got {n_action_steps}")
+        if update_memory not in ("every_step", "on_query"):
+            raise ConfigError(f"update_memory: expected 'every_step' or 'on_query', got {update_memory!r}")
+        if temporal_ensemble is not None and temporal_ensemble < 0:
+            raise ConfigError(f"temporal_ensemble: expected a weight m >= 0 (ACT uses 0.01) or None, got {temporal_ensemble}")
+        self.cfg, self.device = cfg, torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.norm_stats = norm_stats
+        self.normalizer = Normalizer(norm_stats)
+        self.n_action_steps, self.temporal_ensemble, self.update_memory = n_action_steps, temporal_ensemble, update_memory
+        self.cameras, self.image_size, self.chunk = list(cfg.data.cameras), cfg.data.image_size, K
+        self.proprio_dim = model.spec.proprio_dim
+        self._seed = seed
+        self.reset(seed)
+
+    # ---- loading / saving --------------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device: str = "cpu", submodules_fn: Callable | None = None,
+                        **kwargs) -> "HiMemPolicy":
+        """Load from a checkpoint dir (model.safetensors, config.json, norm_stats.json) or a run dir (newest one).
+
+        ``submodules_fn(cfg, spec) -> {"encoder", "planner", "executor"}`` overrides the Stage II modules (tests).
+        """
+        from himem.models.himem_wam import HiMemWAM, ModelSpec, default_submodules
+        from himem.train.checkpoint import load_checkpoint
+
+        state, config, stats = load_checkpoint(path, device="cpu")
+        if "model_spec" not in state:
+            raise DataError(f"{path}: not a Stage III (HiMemWAM) checkpoint (no 'model_spec' weight); "
+                            "pass RUN/stage3 or RUN/stage3_no_memory, or a checkpoint directory inside them")
+        cfg = _config_from_dict(config)
+        spec = ModelSpec.from_tensor(state["model_spec"])
+        model = HiMemWAM(cfg, spec, (submodules_fn or default_submodules)(cfg, spec))
+        model.load_state_dict(state)
+        return cls(model, cfg, stats, device=device, seed=cfg.seed, **kwargs)
+
+    def save_pretrained(self, path: str | Path) -> Path:
+        """Write model.safetensors, config.json and norm_stats.json into ``path`` (atomic files)."""
+        from himem.config import to_dict
+        from himem.data.store import atomic_write_text
+        from himem.train.checkpoint import save_safetensors
+
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        save_safetensors(path / "model.safetensors", self.model.state_dict())
+        atomic_write_text(path / "config.json", json.dumps(to_dict(self.cfg), indent=2))
+        atomic_write_text(path / "norm_stats.json", json.dumps(self.norm_stats))
+        return path
+
+    # ---- episode state ---------------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> None:
+        """New episode: empty the bank, the action queue and the ensemble; reseed sampling."""
+        self.state = self.model.init_state(1, device=self.device)
+        self.queue: deque[np.ndarray] = deque()
+        self._ensemble: list[tuple[int, np.ndarray]] = []  # (step the chunk was predicted at, (K, A) actions)
+        self.t = 0
+        self.bank_size_log: list[int] = []
+        self.generator = torch.Generator(device=self.device).manual_seed(self._seed if seed is None else int(seed))
+
+    # ---- obs -> tensors ----------------------------------------------------------------------------------------------
+    def _obs_to_batch(self, obs: dict[str, Any]) -> dict:
+        from himem.data.transforms import check_proprio, images_to_tensor
+
+        for key in ("images", "proprio"):
+            if key not in obs:
+                raise DataError(f"observation: missing {key!r}; expected keys images, proprio, instruction")
+        images = images_to_tensor(obs["images"], self.cameras, self.image_size)  # (V, 3, S, S)
+        proprio = self.normalizer.normalize(C.PROPRIO, check_proprio(obs["proprio"], self.proprio_dim))
+        return {
+            C.OBS_IMAGES: images[None, None].to(self.device),  # (1, 1, V, 3, S, S)
+            C.OBS_PROPRIO: torch.as_tensor(np.asarray(proprio, np.float32), device=self.device)[None, None],  # (1, 1, P)
+            C.OBS_INSTRUCTION: [str(obs.get("instruction", ""))],
+        }
+
+    @torch.no_grad()
+    def _model_step(self, obs: dict[str, Any]) -> np.ndarray:
+        batch = self._obs_to_batch(obs)
+        out = self.model.step(batch, self.state)
+        a = out.act
+        if self.cfg.memory.decoder == "gmm" and self.cfg.memory.sample_actions:
+            actions = self.model.action_decoder.sample(a, self.generator)
+        else:
+            actions = a.actions
+        self.bank_size_log.append(int(out.bank_size[0, 0]))
+        chunk = actions[0, 0].float().cpu().numpy()  # (K, A) normalized
+        return np.asarray(self.normalizer.unnormalize(C.ACTION, chunk), np.float32)
+
+    def predict_action_chunk(self, obs: dict[str, Any]) -> np.ndarray:
+        """One model step at the current t (reads and maybe writes memory): the chunk a_{t:t+K-1}, (K, A) env units."""
+        chunk = self._model_step(obs)
+        self.t += 1
+        return chunk
+
+    def select_action(self, obs: dict[str, Any]) -> np.ndarray:
+        """One (A,) action for the current step (from the chunk queue or the temporal ensemble)."""
+        t = self.t
+        if self.temporal_ensemble is not None:
+            self._ensemble.append((t, self.predict_action_chunk(obs)))
+            self._ensemble = [(s, c) for s, c in self._ensemble if t - s < self.chunk]
+            preds = np.stack([c[t - s] for s, c in self._ensemble])  # oldest first
+            w = np.exp(-self.temporal_ensemble * np.arange(len(preds)))
+            return (preds * (w / w.sum())[:, None]).sum(0).astype(np.float32)
+        if not self.queue:
+            chunk = self.predict_action_chunk(obs)
+            self.queue.extend(chunk[: self.n_action_steps])
+        elif self.update_memory == "every_step":
+            self.predict_action_chunk(obs)  # keep the bank exactly as in training; the chunk itself is not used
+        else:
+            self.t += 1
+        return self.queue.popleft()
+
+    # ---- inspection ------------------------------------------------------------------------------------------------
+    @property
+    def memory_trace(self) -> dict[str, np.ndarray]:
+        """What the memory did this episode (for plots): per-step gates and writes, and the current bank."""
+        st = self.state
+        if st is None:
+            return {"enabled": np.array(False)}
+        cat = lambda xs: torch.cat(xs).numpy() if xs else np.zeros(0, np.float32)  # noqa: E731
+        written = cat(st.write_log).astype(bool)
+        n = int(st.count[0])
+        return {
+            "enabled": np.array(True),
+            "alpha_r": cat(st.alpha_r_log),  # (t,) read gate per model step
+            "alpha_w": cat(st.alpha_w_log),  # (t,) write gate per model step
+            "written": written,  # (t,) write decision per model step
+            "write_steps": np.flatnonzero(written),  # model steps that wrote
+            "bank_size": np.asarray(self.bank_size_log, np.int64),  # (t,) |M_t| read at each model step
+            "tokens": st.tokens[0, :n].cpu().numpy(),  # (count, D_m) current bank
+            "slot_steps": st.slot_steps[0, :n].cpu().numpy(),  # step each slot was written (summary: newest folded)
+            "evicted": np.array(int(st.evicted[0])),  # tokens folded into the summary slot
+        }

@@ -1,0 +1,298 @@
+"""Stage I: train the latent-action tokenizer, then extract Z^l = (z^l_1 ... z^l_{T-1}) per episode.
+
+Run layout (one experiment root RUN)::
+
+    RUN/flow/                   flow cache (``himem flow``), checked fresh before training/extraction
+    RUN/stage1/checkpoints/     tokenizer checkpoints (+ the flow_decoder artifact Stage II loads frozen)
+    RUN/stage1/val_metrics.json held-out flow L1 (vs zero / mean flow) and linear-probe R^2
+    RUN/latents/000000.safetensors   z (T-1, D_l) posterior means, float32
+    RUN/latents/manifest.json   tokenizer checkpoint + hash, store fingerprint, latent_dim, episodes
+
+Train/val: ``data.val_fraction`` of the episodes (a seeded choice) are held out of training and
+used for the validation metrics; extraction covers every episode.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from himem import constants as C
+from himem.config import HiMemConfig, get_preset, to_dict
+from himem.data.store import EpisodeStore, atomic_write_text
+from himem.errors import DataError, StaleCacheError
+from himem.flow.cache import FlowSource, check_cache
+from himem.models.tokenizer import FLOW_DECODER_ARTIFACT, LatentActionTokenizer, flow_l1, load_tokenizer, pool_flow
+
+LATENTS_FORMAT = "himem-latents"
+LATENTS_VERSION = 1
+
+
+# ---- helpers ---------------------------------------------------------------------------------
+def flow_refresh_command(cfg: HiMemConfig, run: str | os.PathLike) -> str:
+    """The one command that (re)builds RUN/flow for this config (flow overrides that differ from the preset included)."""
+    try:
+        base = to_dict(get_preset(cfg.preset).flow)
+    except Exception:
+        base = {}
+    mine = to_dict(cfg.flow)
+    extra = "".join(f" flow.{k}={','.join(map(str, v)) if isinstance(v, list) else v}" for k, v in mine.items() if base.get(k) != v)
+    return f"himem flow --store {cfg.data.store} --run {run} --preset {cfg.preset}{extra}"
+
+
+def check_flow(cfg: HiMemConfig, run: str | os.PathLike, store: EpisodeStore) -> FlowSource:
+    """The run's FlowSource if the cache is fresh for (store, cfg.flow); else StaleCacheError naming the fix."""
+    check_cache(Path(run) / "flow", store, cfg.flow, flow_refresh_command(cfg, run))
+    return FlowSource(Path(run) / "flow", cameras=cfg.data.cameras, in_memory=cfg.data.in_memory)
+
+
+def split_episodes(indices: Sequence[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """Seeded (train, val) split; val gets round(val_fraction * n) episodes, train keeps at least one."""
+    idx = list(indices)
+    n_val = min(len(idx) - 1, int(round(val_fraction * len(idx)))) if len(idx) > 1 else 0
+    perm = np.random.default_rng(seed).permutation(len(idx))
+    val = sorted(idx[j] for j in perm[:n_val])
+    return [i for i in idx if i not in set(val)], val
+
+
+def file_hash(path: str | os.PathLike) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _require_store(cfg: HiMemConfig) -> EpisodeStore:
+    if not cfg.data.store:
+        raise DataError("data.store is empty; pass --store DIR (or data.store=DIR) pointing at an episode store")
+    return EpisodeStore(cfg.data.store)
+
+
+def _dataset(store, cameras, image_size, stats, episodes, flow_src, in_memory=True):
+    from himem.data.sampler import WindowDataset
+
+    return WindowDataset(store, cameras, length=2, image_size=image_size, stats=stats, episodes=episodes,
+                         sources={C.FLOW: flow_src}, in_memory=in_memory)
+
+
+def _batches(ds, batch_size: int):
+    from torch.utils.data import DataLoader
+
+    return DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=0)
+
+
+# ---- training --------------------------------------------------------------------------------
+def build_model(cfg: HiMemConfig, store: EpisodeStore, flow_size: int) -> tuple[LatentActionTokenizer, dict]:
+    kw = dict(views=len(cfg.data.cameras), proprio_dim=store.proprio_dim, action_dim=store.action_dim,
+              image_size=cfg.data.image_size, flow_size=flow_size)
+    return LatentActionTokenizer(cfg.tokenizer, **kw), kw
+
+
+def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progress: bool = True, stop_at: int | None = None) -> Path:
+    """Train the tokenizer into RUN/stage1; returns the final checkpoint directory."""
+    from himem.data.normalize import load_or_compute_stats
+    from himem.train.loop import Trainer
+    from himem.train.seed import seed_everything
+
+    run = Path(run)
+    store = _require_store(cfg)
+    flow_src = check_flow(cfg, run, store)  # refuses a stale or missing cache
+    seed_everything(cfg.seed)
+    stats = load_or_compute_stats(store)
+    train_eps, val_eps = split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed)
+    ds = _dataset(store, cfg.data.cameras, cfg.data.image_size, stats, train_eps, flow_src, cfg.data.in_memory)
+    model, kw = build_model(cfg, store, flow_src.size)
+    full = to_dict(cfg)
+    full["_stage1"] = kw
+    full["_stage1_inputs"] = {"store_fingerprint": store.fingerprint(), "flow_key": flow_src.manifest["key"],
+                              "train_episodes": train_eps, "val_episodes": val_eps}
+    trainer = Trainer(model, ds, cfg.train1, run / "stage1", full, norm_stats=stats, seed=cfg.seed,
+                      extra_artifacts=lambda: {FLOW_DECODER_ARTIFACT: model.flow_decoder.state_dict()},
+                      progress=progress, desc="stage1")
+    ckpt = trainer.fit(resume=resume, stop_at=stop_at)
+    if val_eps and (stop_at is None or trainer.step >= cfg.train1.steps):
+        val = _dataset(store, cfg.data.cameras, cfg.data.image_size, stats, val_eps, flow_src, cfg.data.in_memory)
+        metrics = evaluate(trainer.module.to("cpu").eval(), ds, val)
+        atomic_write_text(run / "stage1" / "val_metrics.json", json.dumps(metrics, indent=2))
+    return ckpt
+
+
+# ---- evaluation ------------------------------------------------------------------------------
+@torch.no_grad()
+def collect(model: LatentActionTokenizer, ds, batch_size: int = 64) -> dict[str, np.ndarray]:
+    """Posterior means, decoded flow, pooled target flow, actions and masks over every valid transition."""
+    model.eval()
+    d = model.cfg.decode_size
+    out = {k: [] for k in ("mu", "flow_hat", "flow", "action", "labelled")}
+    for batch in _batches(ds, batch_size):
+        mu, valid = model.encode(batch)
+        if not valid.any():
+            continue
+        it = batch[C.OBS_IMAGES][:, 0]
+        out["mu"].append(mu[valid])
+        out["flow_hat"].append(model.flow_decoder(mu, it)[valid])
+        out["flow"].append(pool_flow(batch[C.FLOW][:, 0], d)[valid])
+        out["action"].append(batch[C.ACTIONS][:, 0][valid])
+        out["labelled"].append(batch[C.ACTIONS_MASK][:, 0][valid])
+    return {k: torch.cat(v).numpy() for k, v in out.items()}
+
+
+def linear_probe_r2(z_tr: np.ndarray, y_tr: np.ndarray, z_te: np.ndarray, y_te: np.ndarray, ridge: float = 1e-3) -> float:
+    """R^2 (1 - SS_res / SS_tot, pooled over action dims) of a ridge-regularized linear map z -> a."""
+    X = np.concatenate([z_tr, np.ones((len(z_tr), 1))], 1)
+    W = np.linalg.solve(X.T @ X + ridge * np.eye(X.shape[1]), X.T @ y_tr)
+    pred = np.concatenate([z_te, np.ones((len(z_te), 1))], 1) @ W
+    ss_res = ((pred - y_te) ** 2).sum()
+    ss_tot = ((y_te - y_te.mean(0)) ** 2).sum()
+    return float(1.0 - ss_res / max(ss_tot, 1e-12))
+
+
+def evaluate(model: LatentActionTokenizer, train_ds, val_ds, batch_size: int = 64) -> dict[str, float]:
+    """Held-out flow L1 of D_flow(mu, o_t) vs a zero-flow and a (training) mean-flow predictor; probe R^2."""
+    tr, te = collect(model, train_ds, batch_size), collect(model, val_ds, batch_size)
+    if len(te["mu"]) == 0:
+        raise DataError("evaluate: the validation set has no transitions; use more episodes or a larger data.val_fraction")
+    mean_flow = tr["flow"].mean(0, keepdims=True)  # (1, V, 2, d, d)
+    res = {
+        "val_transitions": int(len(te["mu"])),
+        "flow_l1": float(np.abs(te["flow_hat"] - te["flow"]).mean()),
+        "flow_l1_zero": float(np.abs(te["flow"]).mean()),
+        "flow_l1_mean": float(np.abs(te["flow"] - mean_flow).mean()),
+    }
+    res["ratio_vs_zero"] = res["flow_l1_zero"] / max(res["flow_l1"], 1e-12)
+    res["ratio_vs_mean"] = res["flow_l1_mean"] / max(res["flow_l1"], 1e-12)
+    ltr, lte = tr["labelled"].astype(bool), te["labelled"].astype(bool)
+    if ltr.sum() > tr["mu"].shape[1] and lte.sum() > 1:
+        res["probe_r2"] = linear_probe_r2(tr["mu"][ltr], tr["action"][ltr], te["mu"][lte], te["action"][lte])
+    else:
+        res["probe_r2"] = float("nan")
+    return res
+
+
+# ---- latents ---------------------------------------------------------------------------------
+def extract_latents(cfg: HiMemConfig, run: str | os.PathLike, batch_size: int = 128, progress: bool = True) -> Path:
+    """Write RUN/latents/{episode:06d}.safetensors (z: (T-1, D_l) posterior means) + manifest.json.
+
+    Frames, cameras, image size and normalization come from the tokenizer checkpoint (what it was
+    trained on), the store from ``cfg.data.store``. Episodes already extracted with the same
+    checkpoint are skipped; every file is written atomically and the manifest last.
+    """
+    from safetensors import safe_open
+    from tqdm import tqdm
+
+    from himem.config.base import from_dict
+    from himem.config.data import DataConfig
+    from himem.config.flow import FlowConfig
+    from himem.train.checkpoint import save_safetensors
+
+    run = Path(run)
+    store = _require_store(cfg)
+    model, cfg_dict, ckpt = load_tokenizer(run / "stage1")
+    tdata = from_dict(DataConfig, cfg_dict["data"], "data")
+    tflow = from_dict(FlowConfig, cfg_dict["flow"], "flow")
+    check_cache(run / "flow", store, tflow, flow_refresh_command(cfg, run))
+    flow_src = FlowSource(run / "flow", cameras=tdata.cameras)
+    stats = json.loads((ckpt / "norm_stats.json").read_text())
+    tok_hash = file_hash(ckpt / "model.safetensors")
+    out = run / "latents"
+    out.mkdir(parents=True, exist_ok=True)
+    eps = store.episode_indices()
+    lengths = {}
+    for i in tqdm(eps, desc="extract-latents", unit="ep", disable=not progress):
+        T = store.info(i).length
+        lengths[i] = T - 1
+        path = out / f"{i:06d}.safetensors"
+        if path.exists():
+            try:
+                with safe_open(str(path), "pt") as f:
+                    meta = f.metadata() or {}
+                if meta.get("tokenizer_hash") == tok_hash and meta.get("episode_hash") == store.info(i).content_hash:
+                    continue
+            except Exception:
+                pass
+        ds = _dataset(store, tdata.cameras, tdata.image_size, stats, [i], flow_src, in_memory=True)
+        zs = []
+        for batch in _batches(ds, batch_size):
+            mu, valid = model.encode(batch)
+            zs.append(mu[valid])
+        z = torch.cat(zs)  # (T-1, D_l): rows for s = 0 .. T-2
+        if z.shape[0] != T - 1:
+            raise DataError(f"extract-latents: episode {i} gave {z.shape[0]} latents, expected T-1 = {T - 1}; the flow cache is inconsistent, recompute it")
+        save_safetensors(path, {"z": z.float()}, metadata={"tokenizer_hash": tok_hash, "episode_hash": store.info(i).content_hash})
+    for p in out.glob("[0-9]*.safetensors"):
+        if int(p.stem) not in lengths:
+            p.unlink()
+    manifest = {
+        "format": LATENTS_FORMAT,
+        "version": LATENTS_VERSION,
+        "tokenizer_checkpoint": str(ckpt.resolve()),
+        "tokenizer_hash": tok_hash,
+        "store": str(store.root.resolve()),
+        "store_fingerprint": store.fingerprint(),
+        "latent_dim": int(model.cfg.latent_dim),
+        "episodes": eps,
+        "lengths": {str(k): v for k, v in lengths.items()},
+    }
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2))
+    return out
+
+
+class LatentSource:
+    """PerStepSource over extracted Z^l: ``read(episode, start, stop) -> (n, D_l)`` float32, T-1 rows per episode."""
+
+    def __init__(self, root: str | os.PathLike, in_memory: bool = True):
+        self.root = Path(root)
+        path = self.root / "manifest.json"
+        run = self.root.parent
+        if not path.exists():
+            raise StaleCacheError(f"latents {self.root} are missing; extract them with `himem extract-latents --run {run}`")
+        self.manifest = json.loads(path.read_text())
+        self.latent_dim = int(self.manifest["latent_dim"])
+        self.in_memory = in_memory
+        self._cache: dict[int, np.ndarray] = {}
+
+    @property
+    def refresh(self) -> str:
+        return f"himem extract-latents --run {self.root.parent}"
+
+    def check(self, store: EpisodeStore, tokenizer_ckpt: str | os.PathLike | None = None) -> None:
+        """Refuse latents extracted from another store state or another tokenizer checkpoint (one line)."""
+        m = self.manifest
+        if m.get("store_fingerprint") != store.fingerprint():
+            raise StaleCacheError(f"latents {self.root} are stale (the store's episodes changed since extraction); re-extract them with `{self.refresh}`")
+        if tokenizer_ckpt is not None:
+            from himem.train.checkpoint import resolve_checkpoint
+
+            p = Path(tokenizer_ckpt)
+            if (p / "stage1").is_dir() and not (p / "checkpoints").is_dir():
+                p = p / "stage1"
+            ck = resolve_checkpoint(p)
+            if file_hash(ck / "model.safetensors") != m.get("tokenizer_hash"):
+                raise StaleCacheError(f"latents {self.root} are stale (extracted with another tokenizer checkpoint than {ck}); re-extract them with `{self.refresh}`")
+        missing = [i for i in m["episodes"] if not (self.root / f"{i:06d}.safetensors").exists()]
+        if missing:
+            raise StaleCacheError(f"latents {self.root} lack episode {missing[0]}; re-extract them with `{self.refresh}`")
+
+    def episode(self, index: int) -> np.ndarray:
+        z = self._cache.get(index)
+        if z is None:
+            from himem.train.checkpoint import load_safetensors
+
+            path = self.root / f"{int(index):06d}.safetensors"
+            if not path.exists():
+                raise StaleCacheError(f"latents {self.root} have no episode {index}; re-extract them with `{self.refresh}`")
+            z = load_safetensors(path)["z"].numpy()
+            if self.in_memory:
+                self._cache[index] = z
+        return z
+
+    def read(self, episode_index: int, start: int, stop: int) -> np.ndarray:
+        return self.episode(int(episode_index))[max(0, start) : max(0, stop)]

@@ -1,0 +1,79 @@
+"""Window sampler: padding masks at episode ends, action-free steps masked, normalization, chunks."""
+
+import numpy as np
+import pytest
+import torch
+
+from himem import constants as C
+from himem.data.normalize import Normalizer, load_or_compute_stats
+from himem.data.sampler import WindowDataset, chunk_targets
+from himem.data.synthetic import make_synthetic_store
+from himem.errors import DataError
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    return make_synthetic_store(tmp_path_factory.mktemp("s") / "syn", episodes=3, T=12, size=16, action_free=1)
+
+
+class HalfSource:
+    """A per-transition source with T-1 rows (like Z^l)."""
+
+    def __init__(self, store):
+        self.store = store
+
+    def read(self, i, start, stop):
+        T = self.store.info(i).length
+        rows = np.arange(T - 1, dtype=np.float32)[:, None] + 100 * i
+        return rows[start:stop]
+
+
+def test_window_padding_and_masks(store):
+    stats = load_or_compute_stats(store)
+    ds = WindowDataset(store, ["front", "wrist"], length=5, image_size=16, stats=stats, sources={"z": HalfSource(store)})
+    assert len(ds) == 36  # one window per start step
+    item = ds[9]  # episode 0, start 9: steps 9, 10, 11 inside, 2 padded
+    assert item[C.PAD_MASK].tolist() == [True, True, True, False, False]
+    assert item[C.ACTIONS_MASK].tolist() == [True, True, True, False, False]
+    assert torch.all(item[C.ACTIONS][3:] == 0)
+    assert item[C.OBS_IMAGES].shape == (5, 2, 3, 16, 16)
+    assert torch.equal(item[C.OBS_IMAGES][3], item[C.OBS_IMAGES][2])  # edge padding
+    assert item[C.TIMESTEP].tolist() == [9, 10, 11, 11, 11]
+    # the T-1-row source: rows 9, 10 exist, 11 does not
+    assert item["z_mask"].tolist() == [True, True, False, False, False]
+    assert item["z"][:2, 0].tolist() == [9.0, 10.0]
+
+
+def test_action_free_steps_are_masked(store):
+    ds = WindowDataset(store, ["front"], length=4, image_size=16, stats=load_or_compute_stats(store), episodes=[2])
+    for k in range(len(ds)):
+        it = ds[k]
+        assert not it[C.ACTIONS_MASK].any() and torch.all(it[C.ACTIONS] == 0)
+        assert it[C.PAD_MASK].any()
+
+
+def test_normalization_uses_saved_stats(store):
+    stats = load_or_compute_stats(store)
+    assert (store.root / "stats.json").exists() and stats["fingerprint"] == store.fingerprint()
+    ds = WindowDataset(store, ["front"], length=12, image_size=16, stats=stats, episodes=[0, 1], starts="episode")
+    acts = torch.cat([ds[k][C.ACTIONS] for k in range(2)])
+    np.testing.assert_allclose(acts.mean(0).numpy(), 0.0, atol=1e-5)  # labelled actions come from episodes 0, 1 only
+    n = Normalizer(stats)
+    x = np.array([[0.1, -0.2]], np.float32)
+    np.testing.assert_allclose(n.unnormalize(C.ACTION, n.normalize(C.ACTION, x)), x, atol=1e-6)
+
+
+def test_resize_and_camera_errors(store):
+    ds = WindowDataset(store, ["wrist"], length=2, image_size=32, stats=None)
+    assert ds[0][C.OBS_IMAGES].shape == (2, 1, 3, 32, 32)
+    with pytest.raises(DataError, match="camera 'top' is not recorded"):
+        WindowDataset(store, ["top"], length=2, image_size=16, stats=None)
+
+
+def test_chunk_targets():
+    seq = torch.arange(6.0).view(1, 6)
+    mask = torch.tensor([[1, 1, 1, 1, 0, 0]], dtype=torch.bool)
+    ch, m = chunk_targets(seq, mask, 3)
+    assert ch.shape == (1, 4, 3)
+    assert ch[0, 1].tolist() == [1.0, 2.0, 3.0]
+    assert m[0, 2].tolist() == [True, True, False]

@@ -1,0 +1,153 @@
+"""The native episode store: round trips, atomic appends, and clear errors on bad input."""
+
+import multiprocessing as mp
+import os
+import shutil
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from himem.data.schema import Episode
+from himem.data.store import EpisodeStore
+from himem.data.synthetic import make_episode, make_synthetic_store
+from himem.errors import DataError
+
+
+def _store(tmp_path, **kw):
+    return EpisodeStore.create(tmp_path / "s", cameras={"front": (16, 16), "wrist": (16, 16)}, proprio_dim=4, action_dim=2, **kw)
+
+
+def _ep(T=10, seed=0, **kw):
+    return make_episode(T=T, size=16, seed=seed, **kw)
+
+
+def test_round_trip_and_windows(tmp_path):
+    s = _store(tmp_path)
+    ep = _ep(T=20)
+    i = s.append(ep)
+    assert i == 0 and len(s) == 1
+    back = s.read_episode(0)
+    for c in ("front", "wrist"):
+        np.testing.assert_array_equal(back.images[c], ep.images[c])
+    np.testing.assert_array_equal(back.proprio, ep.proprio)
+    np.testing.assert_array_equal(back.action, ep.action)
+    assert back.action_mask.all() and back.instruction == ep.instruction and back.metadata["phase"] == ep.metadata["phase"]
+    w = s.read_window(0, 15, 30, cameras=["front"])
+    assert w.proprio.shape == (5, 4) and list(w.images) == ["front"]
+    # reopening sees the same content; the fingerprint changes when an episode is added
+    fp = s.fingerprint()
+    assert EpisodeStore(s.root).fingerprint() == fp
+    s.append(_ep(seed=1))
+    assert s.fingerprint() != fp
+
+
+def test_action_free_episode_is_first_class(tmp_path):
+    s = _store(tmp_path)
+    s.append(_ep(action_free=True))
+    back = s.read_episode(0)
+    assert not back.action_mask.any() and np.all(back.action == 0)
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda e: e.images.pop("wrist"), r"missing camera 'wrist'"),
+        (lambda e: e.images.__setitem__("front", e.images["front"][:, :8]), r"images\['front'\].*frame size"),
+        (lambda e: e.images.__setitem__("front", e.images["front"][..., 0]), r"images\['front'\].*\(T, H, W, 3\)"),
+        (lambda e: e.action.__setitem__((3, 0), np.nan), r"'action' has NaN/inf at step 3"),
+        (lambda e: e.images.__setitem__("front", e.images["front"].astype(np.float32)), r"must be uint8"),
+    ],
+)
+def test_bad_episode_errors_name_field_and_fix(tmp_path, mutate, match):
+    s = _store(tmp_path)
+    ep = _ep()
+    mutate(ep)
+    with pytest.raises(DataError, match=match):
+        s.append(ep)
+    assert len(s) == 0
+
+
+def test_empty_episode_error(tmp_path):
+    s = _store(tmp_path)
+    ep = Episode(images={"front": np.zeros((0, 16, 16, 3), np.uint8), "wrist": np.zeros((0, 16, 16, 3), np.uint8)},
+                 proprio=np.zeros((0, 4), np.float32), action=np.zeros((0, 2), np.float32), task="t")
+    with pytest.raises(DataError, match="empty"):
+        s.append(ep)
+
+
+def test_truncated_and_corrupt_episode_errors(tmp_path):
+    s = _store(tmp_path)
+    s.append(_ep(T=40))
+    s.append(_ep(T=40, seed=1))
+    # corrupt: overwrite a compressed chunk of episode 0's front camera with garbage
+    chunk_dir = s.root / "episodes" / "000000" / "images" / "front" / "c"
+    chunk = sorted(p for p in chunk_dir.rglob("*") if p.is_file())[0]
+    chunk.write_bytes(b"\x00garbage" * 10)
+    s2 = EpisodeStore(s.root)
+    with pytest.raises(DataError, match=r"episode 0 field 'images/front'.*corrupt"):
+        s2.read_episode(0)
+    # truncated: delete the proprio array of episode 1
+    shutil.rmtree(s.root / "episodes" / "000001" / "proprio")
+    with pytest.raises(DataError, match=r"episode 1 has no field 'proprio'"):
+        EpisodeStore(s.root).read_episode(1)
+    assert len(EpisodeStore(s.root).check()) == 2
+    # a corrupt store.json
+    (s.root / "store.json").write_text("{not json")
+    with pytest.raises(DataError, match="store.json is corrupt"):
+        EpisodeStore(s.root)
+
+
+def _slow_writer(root):
+    """Append a big episode; the parent kills this process mid-write."""
+    s = EpisodeStore(root)
+    ep = make_episode(T=4000, size=16, seed=3)
+    s.append(ep)
+
+
+def test_killed_append_is_never_visible(tmp_path):
+    s = _store(tmp_path)
+    s.append(_ep())
+    ctx = mp.get_context("spawn")
+    p = ctx.Process(target=_slow_writer, args=(str(s.root),))
+    p.start()
+    # wait until the writer has started writing its temporary episode, then kill it
+    deadline = time.time() + 60
+    while time.time() < deadline and not list((s.root / "episodes").glob(".tmp-*")):
+        time.sleep(0.01)
+    assert list((s.root / "episodes").glob(".tmp-*")), "writer never started"
+    os.kill(p.pid, signal.SIGKILL)
+    p.join()
+    reader = EpisodeStore(s.root)
+    assert reader.episode_indices() == [0]  # the partial episode is invisible
+    assert reader.read_episode(0).length == 10
+    assert reader.clean_tmp() >= 1
+
+
+def test_concurrent_writers_get_distinct_indices(tmp_path):
+    s = _store(tmp_path)
+    ctx = mp.get_context("spawn")
+    ps = [ctx.Process(target=_append_small, args=(str(s.root), k)) for k in range(3)]
+    [p.start() for p in ps]
+    [p.join() for p in ps]
+    assert EpisodeStore(s.root).episode_indices() == [0, 1, 2]
+
+
+def _append_small(root, seed):
+    EpisodeStore(root).append(make_episode(T=8, size=16, seed=seed))
+
+
+def test_store_create_refuses_mismatch(tmp_path):
+    _store(tmp_path)
+    with pytest.raises(DataError, match="already exists"):
+        _store(tmp_path)
+    with pytest.raises(DataError, match="exists with"):
+        EpisodeStore.create(tmp_path / "s", cameras={"front": (32, 32)}, proprio_dim=4, action_dim=2, exist_ok=True)
+    with pytest.raises(DataError, match="no store.json"):
+        EpisodeStore(tmp_path / "nothing")
+
+
+def test_synthetic_store(tmp_path):
+    s = make_synthetic_store(tmp_path / "syn", episodes=3, T=12, size=16, action_free=1)
+    assert len(s) == 3 and not s.read_episode(2).action_mask.any() and s.read_episode(0).action_mask.all()

@@ -1,0 +1,78 @@
+"""D_act: shapes, masked losses, exact GMM likelihood, whole-chunk access, learning a tiny problem."""
+
+import math
+
+import pytest
+import torch
+
+from himem.config.memory import MemoryConfig
+from himem.models.action_decoder import ActionDecoder
+
+B, T, K, DL, D, A = 3, 5, 4, 6, 16, 2
+
+
+def make(kind="deterministic", m=3, seed=0):
+    torch.manual_seed(seed)
+    return ActionDecoder(MemoryConfig(decoder=kind, decoder_hidden=32, decoder_layers=1, gmm_components=m), DL, D, A, K)
+
+
+@pytest.mark.parametrize("kind", ["deterministic", "gmm"])
+def test_shapes_and_masked_loss(kind):
+    dec = make(kind)
+    z, x = torch.randn(B, T, K, DL), torch.randn(B, T, D)
+    out = dec(z, x)
+    assert out.actions.shape == (B, T, K, A)
+    target = torch.randn(B, T, K, A)
+    mask = torch.rand(B, T, K) > 0.4
+    l1 = dec.loss(out, target, mask)
+    target2 = target.clone()
+    target2[~mask] = 1e3  # masked (padded / unlabelled) positions never reach the loss
+    assert torch.allclose(l1, dec.loss(out, target2, mask))
+    assert dec.loss(out, target, torch.zeros_like(mask)).item() == 0.0
+    s = dec.sample(out, torch.Generator().manual_seed(0))
+    assert s.shape == (B, T, K, A)
+    if kind == "deterministic":
+        assert torch.equal(s, out.actions)
+
+
+def test_gmm_nll_is_exact_gaussian_likelihood_for_one_component():
+    dec = make("gmm", m=1)
+    out = dec(torch.randn(B, T, K, DL), torch.randn(B, T, D))
+    target = torch.randn(B, T, K, A)
+    ref = -torch.distributions.Normal(out.means[..., 0, :], out.log_std[..., 0, :].exp()).log_prob(target).sum(-1)
+    torch.testing.assert_close(dec.nll(out, target), ref)
+    # mixture of two identical components has the same likelihood (log-sum-exp of the weights)
+    assert math.isfinite(dec.loss(out, target, torch.ones(B, T, K, dtype=torch.bool)).item())
+
+
+def test_each_action_sees_the_whole_chunk():
+    dec = make()
+    z, x = torch.randn(1, 1, K, DL), torch.randn(1, 1, D)
+    a = dec(z, x).actions
+    z2 = z.clone()
+    z2[0, 0, K - 1] += 1.0  # change only the last latent
+    a2 = dec(z2, x).actions
+    assert (a2[0, 0, 0] - a[0, 0, 0]).abs().sum() > 0  # the first action changes too (chunk summary path)
+    x2 = x + 1.0
+    assert (dec(z, x2).actions - a).abs().sum() > 0  # and it reads the state
+
+
+@pytest.mark.parametrize("kind", ["deterministic", "gmm"])
+def test_learns_a_tiny_latent_to_action_map(kind):
+    torch.manual_seed(0)
+    dec = make(kind, m=2)
+    proj = torch.randn(DL, A)
+    z, x = torch.randn(64, 1, K, DL), torch.randn(64, 1, D)
+    target = z @ proj
+    mask = torch.ones(64, 1, K, dtype=torch.bool)
+    opt = torch.optim.Adam(dec.parameters(), lr=3e-3)
+    first = None
+    for i in range(150):
+        loss = dec.loss(dec(z, x), target, mask)
+        first = loss.item() if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < first - (0.5 if kind == "gmm" else 0.5 * first)
+    mse = (dec(z, x).actions - target).pow(2).mean().item()
+    assert mse < 0.5 * target.pow(2).mean().item()

@@ -1,0 +1,171 @@
+"""HiMemWAM (Stage III model): parallel == sequential, causality, write gating, no-memory ablation, gradients."""
+
+import pytest
+import torch
+
+from himem import constants as C
+from himem.errors import DataError
+from himem_standins import make_batch, make_model, tiny_cfg
+
+
+def visible_memory(model, std=0.5):
+    """W_m starts at zero (x~ = x at the start of Stage III); make memory matter for the tests."""
+    torch.nn.init.normal_(model.memory.w_m.weight, std=std)
+    return model
+
+
+def assert_outputs_equal(p, s, atol=1e-5):
+    torch.testing.assert_close(p.act.actions, s.act.actions, atol=atol, rtol=1e-4)
+    torch.testing.assert_close(p.x_tilde, s.x_tilde, atol=atol, rtol=1e-4)
+    torch.testing.assert_close(p.z_l, s.z_l, atol=atol, rtol=1e-4)
+    torch.testing.assert_close(p.write_logit, s.write_logit, atol=atol, rtol=1e-4)
+    assert torch.equal(p.written, s.written)
+    assert torch.equal(p.bank_size, s.bank_size)
+
+
+@pytest.mark.parametrize("n_max", [3, 32])
+def test_teacher_forced_parallel_equals_sequential(n_max):
+    cfg = tiny_cfg(max_tokens=n_max)
+    m = visible_memory(make_model(cfg)).eval()
+    b = make_batch(cfg, B=2, L=28, valid=[28, 17], boundary_every=2)
+    with torch.no_grad():
+        p, tg, _ = m.run_parallel(b, teacher=True)
+        s, _ = m.run_sequential(b, teacher=True)
+    assert_outputs_equal(p, s)
+    if n_max == 3:
+        assert int(p.bank_size.max()) == 3 and int((p.written.long().sum(1)).max()) > 3  # compression happened
+    lp, _ = m.loss(p, tg)
+    ls, _ = m.loss(s, tg)
+    torch.testing.assert_close(lp, ls, atol=1e-5, rtol=1e-5)
+
+
+def test_after_warmup_fixed_point_equals_sequential():
+    cfg = tiny_cfg(max_tokens=3, fixed_point_iters=40)
+    m = visible_memory(make_model(cfg, seed=1))
+    m.memory.write_gate[-1].bias.data.fill_(0.3)  # about half the steps write
+    m.eval()
+    b = make_batch(cfg, B=2, L=24, valid=[24, 15])
+    with torch.no_grad():
+        p, _, stats = m.run_parallel(b, teacher=False)
+        s, _ = m.run_sequential(b, teacher=False)
+    assert stats["mem/unconverged"].item() == 0.0
+    assert 0 < int(p.written.sum()) < p.written.numel()
+    assert_outputs_equal(p, s)
+    # writes come from the model's own gate: alpha^w > eta, and never on padding
+    step = b[C.PAD_MASK][:, : p.written.shape[1]]
+    assert torch.equal(p.written, (torch.sigmoid(p.write_logit) > cfg.memory.write_threshold) & step)
+
+
+def test_bank_grows_only_when_write_gate_exceeds_threshold_and_never_past_budget():
+    cfg = tiny_cfg(max_tokens=4)
+    m = visible_memory(make_model(cfg, seed=2)).eval()
+    m.memory.write_gate[-1].bias.data.fill_(0.5)
+    b = make_batch(cfg, B=3, L=60 + cfg.data.chunk - 1)
+    tg = m._targets(b)
+    state = m.init_state(3)
+    prev = torch.zeros(3, dtype=torch.long)
+    grew_any = False
+    with torch.no_grad():
+        for t in range(60):
+            obs = {k: (v[:, t : t + 1] if torch.is_tensor(v) else v) for k, v in tg["obs"].items()}
+            out = m.step(obs, state)
+            alpha_w = torch.sigmoid(out.write_logit[:, 0])
+            grew = state.count - prev
+            assert torch.equal(grew > 0, (alpha_w > cfg.memory.write_threshold) & (prev < 4))
+            assert int(state.count.max()) <= 4
+            grew_any |= bool((grew > 0).any())
+            prev = state.count.clone()
+    assert grew_any and int(state.evicted.max()) > 0
+    assert len(state.alpha_w_log) == 60 and len(state.write_log) == 60
+
+
+@pytest.mark.parametrize("teacher", [True, False])
+def test_causality_future_frames_never_change_earlier_outputs(teacher):
+    cfg = tiny_cfg(max_tokens=3)
+    m = visible_memory(make_model(cfg, seed=3)).eval()
+    m.memory.write_gate[-1].bias.data.fill_(0.3)
+    b = make_batch(cfg, L=24)
+    t0 = 9
+    b2 = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in b.items()}
+    b2[C.OBS_IMAGES][:, t0 + 1 :] = torch.rand_like(b2[C.OBS_IMAGES][:, t0 + 1 :])
+    b2[C.OBS_PROPRIO][:, t0 + 1 :] += 5.0
+    with torch.no_grad():
+        p1, _, _ = m.run_parallel(b, teacher=teacher)
+        p2, _, _ = m.run_parallel(b2, teacher=teacher)
+    torch.testing.assert_close(p1.act.actions[:, : t0 + 1], p2.act.actions[:, : t0 + 1], atol=1e-6, rtol=0)
+    assert not torch.allclose(p1.act.actions[:, t0 + 1 :], p2.act.actions[:, t0 + 1 :])
+
+
+def test_no_memory_ablation_is_the_same_model_without_the_bank():
+    full = make_model(tiny_cfg())
+    abl = make_model(tiny_cfg(enabled=False))
+    assert abl.memory is None
+    names_full = {n for n, _ in full.named_parameters() if not n.startswith("memory.")}
+    assert names_full == {n for n, _ in abl.named_parameters()}
+    b = make_batch(abl.cfg)
+    out, _, _ = abl.run_parallel(b)
+    assert torch.equal(out.c_m, torch.zeros_like(out.c_m)) and torch.equal(out.x_tilde, out.x)
+    loss, metrics = abl(b)
+    assert torch.isfinite(loss) and "loss/gate" not in metrics and metrics["mem/teacher"].item() == 0.0
+    s, _ = abl.run_sequential(b)
+    torch.testing.assert_close(out.act.actions, s.act.actions, atol=1e-5, rtol=1e-5)
+
+
+def test_warmup_switch_and_gradients_reach_memory():
+    cfg = tiny_cfg(max_tokens=3, teacher_warmup_steps=2, grad_unroll=2)
+    m = visible_memory(make_model(cfg))
+    b = make_batch(cfg, L=20)
+    m.on_step(0)
+    loss, metrics = m(b)
+    assert metrics["mem/teacher"].item() == 1.0
+    loss.backward()
+    for name in ("encoder.img.weight", "memory.k.weight", "memory.v.weight", "memory.token_net.0.weight",
+                 "memory.write_gate.0.weight", "memory.read_gate.0.weight", "action_decoder.head.weight"):
+        g = dict(m.named_parameters())[name].grad
+        assert g is not None and g.abs().sum() > 0, name
+    m.zero_grad()
+    m.memory.write_gate[-1].bias.data.fill_(0.3)
+    m.on_step(2)
+    loss, metrics = m(b)
+    assert metrics["mem/teacher"].item() == 0.0 and "mem/fixed_point_iters" in metrics
+    loss.backward()
+    g = m.memory.token_net[0].weight.grad  # Gamma_psi learns after warmup through the unrolled pass
+    assert g is not None and g.abs().sum() > 0
+
+
+@pytest.mark.parametrize("decoder", ["deterministic", "gmm"])
+def test_loss_falls_on_a_tiny_problem(decoder):
+    cfg = tiny_cfg(decoder=decoder, teacher_warmup_steps=1000)
+    m = make_model(cfg)
+    b = make_batch(cfg, B=2, L=16)
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    losses = []
+    for i in range(40):
+        m.on_step(i)
+        loss, metrics = m(b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(metrics["loss/act"].item())
+    assert losses[-1] < 0.5 * losses[0] if decoder == "deterministic" else losses[-1] < losses[0] - 1.0
+
+
+def test_action_loss_ignores_unlabelled_and_padded_steps():
+    cfg = tiny_cfg()
+    m = make_model(cfg).eval()
+    b = make_batch(cfg, B=2, L=16, valid=[16, 10])
+    with torch.no_grad():
+        l1, m1 = m(b)
+        b[C.ACTIONS][1, 10:] = 100.0  # padding
+        b[C.ACTIONS][0, 1] = 100.0  # unlabelled step
+        l2, m2 = m(b)
+    torch.testing.assert_close(m1["loss/act"], m2["loss/act"])
+
+
+def test_missing_source_is_a_clear_error():
+    cfg = tiny_cfg()
+    m = make_model(cfg)
+    b = make_batch(cfg)
+    del b[C.LATENT_L]
+    with pytest.raises(DataError, match="latent.low"):
+        m(b)

@@ -1,0 +1,148 @@
+"""The gated memory bank: retrieval, compression, parallel == sequential, gate loss."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from himem.config.memory import MemoryConfig
+from himem.errors import ConfigError
+from himem.models.memory import GatedMemory, gate_loss, masked_mean_pool
+
+D, DH, DL, DM = 16, 4, 6, 8
+
+
+def make(n_max=4, seed=0):
+    torch.manual_seed(seed)
+    cfg = MemoryConfig(token_dim=DM, max_tokens=n_max, heads=2, attn_dim=8, gate_hidden=16)
+    m = GatedMemory(cfg, D, DH, DL)
+    torch.nn.init.normal_(m.w_m.weight, std=0.3)  # W_m starts at 0; make the read visible in x~
+    return m
+
+
+def run_sequential(m, x, g, w):
+    st = m.init_state(x.shape[0])
+    reads, sizes = [], []
+    for t in range(x.shape[1]):
+        r = m.read_step(x[:, t], st)
+        reads.append(r)
+        m.write_step(st, g[:, t], w[:, t], alpha_r=r.alpha_r)
+        sizes.append(st.count.clone())
+    stack = lambda name: torch.stack([getattr(r, name) for r in reads], 1)
+    return {k: stack(k) for k in ("c_m", "alpha_r", "x_tilde", "bank_size")}, st, torch.stack(sizes, 1)
+
+
+def test_empty_bank_reads_zero():
+    m = make()
+    x = torch.randn(3, 7, D)
+    r = m.read_parallel(x, torch.randn(3, 7, DM), torch.zeros(3, 7, dtype=torch.bool))
+    assert torch.equal(r.c_m, torch.zeros_like(r.c_m))
+    assert torch.equal(r.x_tilde, x)
+    assert torch.equal(r.bank_size, torch.zeros(3, 7, dtype=torch.long))
+    st = m.init_state(3)
+    rs = m.read_step(x[:, 0], st)
+    assert torch.equal(rs.c_m, torch.zeros(3, D)) and torch.equal(rs.x_tilde, x[:, 0])
+    # the very first step never sees anything, even when it writes
+    r = m.read_parallel(x, torch.randn(3, 7, DM), torch.ones(3, 7, dtype=torch.bool))
+    assert torch.equal(r.c_m[:, 0], torch.zeros(3, D)) and r.c_m[:, 1].abs().sum() > 0
+
+
+@pytest.mark.parametrize("n_max", [1, 2, 4, 64])
+def test_parallel_equals_sequential_with_compression(n_max):
+    m = make(n_max, seed=n_max)
+    B, T = 3, 40
+    x, g = torch.randn(B, T, D), torch.randn(B, T, DM)
+    w = torch.rand(B, T, generator=torch.Generator().manual_seed(1)) < 0.5
+    w[2] = False  # one episode never writes
+    par = m.read_parallel(x, g, w)
+    seq, st, sizes = run_sequential(m, x, g, w)
+    for k in ("c_m", "alpha_r", "x_tilde"):
+        torch.testing.assert_close(par.__dict__[k], seq[k], atol=1e-5, rtol=1e-5)
+    assert torch.equal(par.bank_size, seq["bank_size"])
+    n_writes = w.long().cumsum(1) - w.long()
+    assert torch.equal(par.bank_size, n_writes.clamp(max=n_max))  # |M_t| = min(writes before t, N_max)
+    assert int(sizes.max()) <= n_max
+
+
+def test_bank_grows_only_on_writes_and_compresses_to_summary():
+    m = make(n_max=3)
+    T = 10
+    g = torch.arange(1, T + 1, dtype=torch.float32)[None, :, None].repeat(1, 1, DM)  # token t = t+1 (all dims)
+    w = torch.tensor([[1, 0, 1, 1, 0, 1, 1, 0, 0, 1]], dtype=torch.bool)
+    st = m.init_state(1)
+    prev = 0
+    for t in range(T):
+        m.write_step(st, g[:, t], w[:, t])
+        c = int(st.count)
+        assert c - prev == (1 if (w[0, t] and prev < 3) else 0)
+        assert c <= 3
+        prev = c
+    written = [t for t in range(T) if w[0, t]]  # steps 0,2,3,5,6,9 -> tokens 1,3,4,6,7,10
+    assert int(st.evicted) == len(written) - 2  # keep N_max - 1 = 2 raw tokens
+    evicted_vals = [t + 1.0 for t in written[:-2]]
+    torch.testing.assert_close(st.tokens[0, 0], torch.full((DM,), sum(evicted_vals) / len(evicted_vals)))
+    torch.testing.assert_close(st.tokens[0, 1:, 0], torch.tensor([7.0, 10.0]))
+    assert st.slot_steps[0].tolist() == [5, 6, 9]
+    assert st.summary_mask()[0].tolist() == [True, False, False]
+    assert [bool(v) for v in torch.cat(st.write_log)] == w[0].tolist()
+    st.reset()
+    assert int(st.count) == 0 and int(st.evicted) == 0 and st.step == 0 and not st.write_log
+    assert torch.equal(st.tokens, torch.zeros_like(st.tokens))
+
+
+def test_retrieval_gradients_reach_projections_and_tokens():
+    m = make()
+    x = torch.randn(2, 12, D)
+    z_h, pooled = torch.randn(2, 12, DH), torch.randn(2, 12, DL)
+    g = m.candidate(x, z_h, pooled)
+    w = torch.ones(2, 12, dtype=torch.bool)
+    r = m.read_parallel(x, g, w)
+    r.x_tilde.pow(2).sum().backward()
+    for name in ("q.weight", "k.weight", "v.weight", "w_m.weight", "read_gate.0.weight", "token_net.0.weight"):
+        p = dict(m.named_parameters())[name]
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_gate_loss_terms():
+    torch.manual_seed(0)
+    logit, alpha_r = torch.randn(2, 6, requires_grad=True), torch.rand(2, 6, requires_grad=True)
+    b = (torch.rand(2, 6) > 0.5).float()
+    bmask = torch.ones(2, 6, dtype=torch.bool)
+    bmask[1, 4:] = False
+    smask = torch.ones(2, 6, dtype=torch.bool)
+    smask[1, 5] = False
+    # BCE term alone
+    l, mt = gate_loss(logit, alpha_r, b, bmask, smask, 0.0, 0.0)
+    ref = F.binary_cross_entropy(torch.sigmoid(logit)[bmask], b[bmask])
+    torch.testing.assert_close(l, ref)
+    # L1 read term alone (lambda_r) is the mean read gate over valid steps; gradient reaches alpha_r only
+    l0, _ = gate_loss(logit, alpha_r, b, bmask, smask, 0.0, 0.0)
+    l1, mt = gate_loss(logit, alpha_r, b, bmask, smask, 2.0, 0.0)
+    torch.testing.assert_close(l1 - l0, 2.0 * alpha_r[smask].mean())
+    torch.testing.assert_close(mt["gate/l1_read"], alpha_r[smask].mean().detach())
+    (l1 - l0).backward()
+    assert alpha_r.grad.abs().sum() > 0 and (logit.grad is None or logit.grad.abs().sum() == 0)
+    # L1 write term alone (lambda_w) is the mean write gate over valid steps
+    l2, _ = gate_loss(logit, alpha_r, b, bmask, smask, 0.0, 3.0)
+    torch.testing.assert_close(l2 - l0, 3.0 * torch.sigmoid(logit)[smask].mean())
+    # nothing valid -> 0, not NaN
+    none = torch.zeros(2, 6, dtype=torch.bool)
+    lz, _ = gate_loss(logit, alpha_r, b, none, none, 1.0, 1.0)
+    assert lz.item() == 0.0
+
+
+def test_masked_mean_pool():
+    z = torch.tensor([[[1.0], [3.0], [100.0]]])
+    assert masked_mean_pool(z, torch.tensor([[True, True, False]])).item() == 2.0
+    assert masked_mean_pool(z, torch.tensor([[False, False, False]])).item() == 0.0
+    assert masked_mean_pool(z).item() == pytest.approx(104 / 3)
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ConfigError, match="memory.max_tokens"):
+        MemoryConfig(max_tokens=0)
+    with pytest.raises(ConfigError, match="memory.write_threshold"):
+        MemoryConfig(write_threshold=1.5)
+    with pytest.raises(ConfigError, match="memory.decoder"):
+        MemoryConfig(decoder="flow")
+    with pytest.raises(ConfigError, match="memory.attn_dim"):
+        MemoryConfig(heads=3, attn_dim=16)

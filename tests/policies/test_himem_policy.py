@@ -1,0 +1,134 @@
+"""HiMemPolicy: save/load round trip, causality, queue/ensemble, memory trace, normalization."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "models"))
+from himem_standins import make_model, standin_submodules, tiny_cfg  # noqa: E402
+
+from himem.errors import ConfigError, DataError  # noqa: E402
+from himem.policies.base import Policy  # noqa: E402
+from himem.policies.himem_policy import HiMemPolicy  # noqa: E402
+
+P, A = 3, 2
+STATS = {"proprio": {"mean": [0.1, -0.2, 0.3], "std": [1.0, 2.0, 0.5]},
+         "action": {"mean": [0.5, -1.0], "std": [2.0, 0.1]}}
+
+
+def episode(T=30, seed=0, size=32, cams=("front", "wrist")):
+    rng = np.random.default_rng(seed)
+    return [{"images": {c: rng.integers(0, 255, (size, size, 3), dtype=np.uint8) for c in cams},
+             "proprio": rng.normal(size=P).astype(np.float32), "instruction": "pick the red cube"} for _ in range(T)]
+
+
+def make_policy(enabled=True, **kw):
+    cfg = tiny_cfg(max_tokens=3, enabled=enabled)
+    m = make_model(cfg, proprio_dim=P, action_dim=A)
+    if m.memory is not None:
+        torch.nn.init.normal_(m.memory.w_m.weight, std=0.5)
+        m.memory.write_gate[-1].bias.data.fill_(0.3)
+    return HiMemPolicy(m, cfg, STATS, **kw)
+
+
+def rollout(policy, obs_list):
+    policy.reset()
+    return np.stack([policy.select_action(o) for o in obs_list])
+
+
+def test_is_a_policy_and_save_load_gives_identical_actions(tmp_path):
+    pol = make_policy()
+    assert isinstance(pol, Policy)
+    obs = episode()
+    a1 = rollout(pol, obs)
+    pol.save_pretrained(tmp_path / "ckpt")
+    cfgd = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    cfgd["_checkpoint"] = {"step": 3}  # the Trainer adds this; loading must ignore it
+    (tmp_path / "ckpt" / "config.json").write_text(json.dumps(cfgd))
+    pol2 = HiMemPolicy.from_pretrained(tmp_path / "ckpt", submodules_fn=standin_submodules)
+    a2 = rollout(pol2, obs)
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(pol.memory_trace["written"], pol2.memory_trace["written"])
+    assert a1.shape == (30, A) and a1.dtype == np.float32
+
+
+@pytest.mark.parametrize("kw", [{"n_action_steps": 1}, {}, {"temporal_ensemble": 0.01}, {"update_memory": "on_query"}])
+def test_causality_future_frames_never_change_earlier_actions(kw):
+    pol = make_policy(**kw)
+    obs = episode(T=30)
+    t0 = 12
+    obs2 = obs[: t0 + 1] + episode(T=30 - t0 - 1, seed=7)
+    a1, a2 = rollout(pol, obs), rollout(pol, obs2)
+    np.testing.assert_array_equal(a1[: t0 + 1], a2[: t0 + 1])
+    assert not np.allclose(a1[t0 + 1 :], a2[t0 + 1 :])
+
+
+def test_reset_clears_memory_and_replays_identically():
+    pol = make_policy(n_action_steps=1)
+    obs = episode()
+    a1 = rollout(pol, obs)
+    assert pol.memory_trace["written"].sum() > 0
+    a2 = rollout(pol, obs)  # rollout resets
+    np.testing.assert_array_equal(a1, a2)
+    pol.reset()
+    tr = pol.memory_trace
+    assert tr["tokens"].shape[0] == 0 and tr["written"].size == 0
+
+
+def test_queue_executes_the_chunk_and_unnormalizes():
+    pol = make_policy()
+    obs = episode(T=8)
+    pol.reset()
+    chunk = pol.predict_action_chunk(obs[0])
+    assert chunk.shape == (pol.chunk, A)
+    pol.reset()
+    acts = np.stack([pol.select_action(o) for o in obs[: pol.chunk]])
+    np.testing.assert_allclose(acts, chunk, rtol=1e-6)  # the whole first chunk is executed
+    # unnormalization: a = a_norm * std + mean
+    with torch.no_grad():
+        pol.reset()
+        raw = pol.model.step(pol._obs_to_batch(obs[0]), pol.model.init_state(1)).act.actions[0, 0].numpy()
+    np.testing.assert_allclose(chunk, raw * np.array([2.0, 0.1]) + np.array([0.5, -1.0]), rtol=1e-5, atol=1e-6)
+
+
+def test_memory_trace_bounded_and_gated():
+    pol = make_policy(n_action_steps=2)
+    rollout(pol, episode(T=60))
+    tr = pol.memory_trace
+    n_max = pol.cfg.memory.max_tokens
+    assert tr["alpha_w"].shape == (60,) and tr["alpha_r"].shape == (60,) and tr["bank_size"].shape == (60,)
+    np.testing.assert_array_equal(tr["written"], tr["alpha_w"] > pol.cfg.memory.write_threshold)
+    assert tr["bank_size"].max() <= n_max and tr["tokens"].shape[0] <= n_max
+    growth = np.diff(np.concatenate([[0], tr["bank_size"]]))
+    assert np.all(growth[1:][~tr["written"][:-1]] == 0)  # the bank grows only after a writing step
+    assert tr["evicted"] > 0 and tr["slot_steps"].max() < 60
+
+
+def test_no_memory_policy_and_bad_inputs():
+    pol = make_policy(enabled=False)
+    a = rollout(pol, episode(T=5))
+    assert a.shape == (5, A) and not pol.memory_trace["enabled"]
+    bad = episode(T=1)[0]
+    del bad["images"]["wrist"]
+    with pytest.raises(DataError, match="wrist"):
+        pol.select_action(bad)
+    bad = episode(T=1)[0]
+    bad["proprio"] = np.zeros(5, np.float32)
+    with pytest.raises(DataError, match="proprio"):
+        pol.select_action(bad)
+    with pytest.raises(ConfigError, match="n_action_steps"):
+        make_policy(n_action_steps=99)
+
+
+def test_from_pretrained_refuses_a_non_stage3_checkpoint(tmp_path):
+    from himem.train.checkpoint import save_safetensors
+
+    d = tmp_path / "stage2"
+    save_safetensors(d / "model.safetensors", {"encoder.w": torch.zeros(1)})
+    (d / "config.json").write_text("{}")
+    with pytest.raises(DataError, match="not a Stage III"):
+        HiMemPolicy.from_pretrained(d)
