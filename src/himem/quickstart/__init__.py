@@ -1,0 +1,1 @@
+"""``himem quickstart``: the main job (collect -> flow -> Stage I -> II -> III + ablations -> eval -> report)."""

@@ -1,0 +1,101 @@
+"""The quickstart's report: a results table, success plots per task and method, links to media."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from himem.data.store import atomic_write_text
+
+METHOD_NAMES = {
+    "expert": "scripted expert",
+    "himem": "HiMem-WAM",
+    "no_memory": "w/o memory",
+    "no_stage2": "w/o Stage II",
+    "dense_history": "dense history",
+}
+
+
+def results_table(results: dict[str, Any]) -> str:
+    """Markdown table: one row per task, one column per method, success in %, with the memory type."""
+    tasks = results["tasks"]
+    methods: list[str] = []
+    for t in tasks.values():
+        for m in t["success"]:
+            if m not in methods:
+                methods.append(m)
+    head = "| task | memory | episodes | " + " | ".join(METHOD_NAMES.get(m, m) for m in methods) + " |"
+    sep = "|---|---|---|" + "---|" * len(methods)
+    rows = [head, sep]
+    for name, t in tasks.items():
+        cells = []
+        for m in methods:
+            v = t["success"].get(m)
+            ci = t.get("ci95", {}).get(m)
+            cells.append("-" if v is None else (f"{100 * v:.0f}%" + (f" [{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]" if ci else "")))
+        rows.append(f"| {name} | {t['memory']} | {t['episodes']} | " + " | ".join(cells) + " |")
+    # averages per memory type
+    for mem in ("M1", "Mn", "markov"):
+        group = [t for t in tasks.values() if t["memory"] == mem]
+        if not group:
+            continue
+        cells = []
+        for m in methods:
+            vals = [t["success"][m] for t in group if m in t["success"]]
+            cells.append(f"**{100 * sum(vals) / len(vals):.0f}%**" if vals else "-")
+        rows.append(f"| *mean {mem}* | {mem} | | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def plot_success(results: dict[str, Any], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = list(results["tasks"])
+    methods: list[str] = []
+    for t in results["tasks"].values():
+        for m in t["success"]:
+            if m not in methods:
+                methods.append(m)
+    fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(tasks)), 3.6))
+    w = 0.8 / max(1, len(methods))
+    x = np.arange(len(tasks))
+    for j, m in enumerate(methods):
+        vals = [results["tasks"][t]["success"].get(m, np.nan) for t in tasks]
+        ax.bar(x + (j - (len(methods) - 1) / 2) * w, vals, w, label=METHOD_NAMES.get(m, m))
+    ax.set_xticks(x, [f"{t}\n({results['tasks'][t]['memory']})" for t in tasks], fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate")
+    ax.legend(fontsize=8, ncol=min(4, len(methods)))
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[str]] | None = None, notes: list[str] | None = None) -> Path:
+    """Write ``results.json`` and ``report.md`` (+ plots) into ``out_dir``; returns the report path."""
+    out_dir = Path(out_dir)
+    atomic_write_text(out_dir / "results.json", json.dumps(results, indent=2))
+    plot = plot_success(results, out_dir / "plots" / "success.png")
+    lines = ["# HiMem-WAM quickstart report", ""]
+    lines += [f"Wall time: {results['wall_seconds'] / 60:.1f} min. Config preset: `{results['config'].get('preset', '?')}`.", ""]
+    lines += ["## Closed-loop success", "", results_table(results), "", f"![success per task and method]({plot.relative_to(out_dir)})", ""]
+    for title, paths in (media or {}).items():
+        if not paths:
+            continue
+        lines += [f"## {title}", ""]
+        for p in paths:
+            rel = Path(p).relative_to(out_dir) if Path(p).is_absolute() and str(p).startswith(str(out_dir)) else Path(p)
+            lines.append(f"![{rel.name}]({rel})" if str(rel).endswith(".png") else f"- [{rel.name}]({rel})")
+        lines.append("")
+    if notes:
+        lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
+    atomic_write_text(out_dir / "report.md", "\n".join(lines))
+    return out_dir / "report.md"
