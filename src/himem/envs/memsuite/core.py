@@ -10,9 +10,10 @@ Mechanics (documented in docs/suite.md):
   When the gripper starts opening, the object drops straight down onto what is below it (the table, a
   block it is stacked on; a cup always lands on the table, covering whatever it is put over).
 - Buttons are pressed by pushing the fingertips below the cap top (edge-triggered; lift 5 cm to re-arm).
-- The status lamp is red during a hold (the observation phase and the delay): moving the gripper or
-  changing the grip command while it is red fails the episode. It is yellow while the task waits
-  for the robot to return to its start pose, green otherwise.
+- The status lamp is red during a hold (the observation phase and the delay): the arms stay frozen,
+  and a motion command above ``hold_tolerance`` (1 cm a step) or a grip change fails the episode. It is yellow while the task waits
+  for the robot to return to its start pose (the delay begins once it is back), blue during a
+  distractor delay (``delay_mode="distractor"``: press the grey side button), green otherwise.
 - Nothing collides; objects move only when held or dropped. Physics realism is traded for a clean,
   deterministic and fast benchmark (a step is a MuJoCo forward pass of mocap bodies plus rendering).
 """
@@ -23,23 +24,23 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from dataclasses import dataclass, field  # noqa: E402
-from types import SimpleNamespace  # noqa: E402
-from typing import Any  # noqa: E402
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+from typing import Any
 
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import gymnasium as gym
+import mujoco
+import numpy as np
 
-from himem.envs.memsuite import scene as S  # noqa: E402
-from himem.errors import ConfigError  # noqa: E402
+from himem.envs.memsuite import scene as S
+from himem.errors import ConfigError
 
 QUANTUM = 1e-4  # positions live on a 0.1 mm grid
 WORKSPACE_LO = np.array([-0.34, -0.26, 0.005])
 WORKSPACE_HI = np.array([0.34, 0.3, 0.32])
 GRASP_XY, GRASP_Z = 0.022, 0.03
 PRESS_Z, REARM_Z = 0.028, 0.05  # fingertip height that presses a button / re-arms it
-HOME_TOL = 0.005
+HOME_TOL = 0.01  # per axis: "back at the start pose"
 GRASPABLE = ("block", "cup")
 _CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.;:'-!?()"
 
@@ -72,7 +73,8 @@ class Obj:
 class World:
     """Kinematic state of one episode: arms, objects, lamps, hold timer, success/failure."""
 
-    def __init__(self, specs: list[S.ObjSpec], arms: int, homes: list[np.ndarray]):
+    def __init__(self, specs: list[S.ObjSpec], arms: int, homes: list[np.ndarray], delay: int = 0, delay_mode: str = "wait"):
+        self.delay, self.delay_mode = int(delay), delay_mode  # what fills the delay: a hold, or the distractor press
         self.specs = {o.name: o for o in specs}
         self.homes = [quantize(h) for h in homes]
         self.arms = [Arm(pos=h.copy()) for h in self.homes]
@@ -80,7 +82,9 @@ class World:
         self.rgba: dict[str, tuple] = {o.name: o.rgba for o in specs}
         self.t = 0  # steps taken so far (= index of the current observation)
         self.hold_left = 0  # remaining steps of the current hold (lamp red)
-        self.hold_after_home = 0  # > 0: waiting for the arms to return home, then hold this many steps
+        self.hold_after_home = False  # waiting for the arms to return to their start poses, then the delay
+        self.delay_after_hold = False  # when the current hold ends, the delay begins
+        self.distract = False  # distractor delay: waiting for the side button to be pressed (lamp blue)
         self.cue_hidden_step = -1  # observation index from which the cue is no longer visible
         self.feedback: str | None = None  # "correct" | "wrong" shown on the feedback lamp
         self.feedback_left = 0
@@ -103,9 +107,23 @@ class World:
         if hides_cue and self.cue_hidden_step < 0:
             self.cue_hidden_step = self.t
 
-    def hold_when_home(self, steps: int) -> None:
-        """After the arms are back at their start poses, hold ``steps`` steps; the cue counts as hidden then."""
-        self.hold_after_home = max(1, int(steps))
+    def begin_delay(self) -> None:
+        """The cue is hidden from now on; fill the delay with a hold (lamp red) or the distractor (lamp blue)."""
+        if self.cue_hidden_step < 0:
+            self.cue_hidden_step = self.t
+        if self.delay_mode == "distractor":
+            self.distract = True
+        else:
+            self.start_hold(self.delay)
+
+    def hold_when_home(self) -> None:
+        """Once the arms are back at their start poses (lamp yellow until then), the delay begins."""
+        self.hold_after_home = True
+
+    def hold_then_delay(self, steps: int) -> None:
+        """Hold ``steps`` steps (e.g. while feedback shows), then the delay begins."""
+        self.start_hold(steps)
+        self.delay_after_hold = True
 
     def fail(self, reason: str) -> None:
         if not (self.success or self.failure):
@@ -130,14 +148,16 @@ class World:
 
     @property
     def waiting(self) -> bool:
-        """True while the robot must not act on the task (hold or waiting for home)."""
-        return self.hold_left > 0 or self.hold_after_home > 0
+        """True while the robot must not act on the task (hold, waiting for home, distractor)."""
+        return self.hold_left > 0 or self.hold_after_home or self.distract
 
     @property
     def lamp(self) -> str:
         if self.hold_left > 0:
             return "hold"
-        return "home" if self.hold_after_home > 0 else "go"
+        if self.distract:
+            return "distract"
+        return "home" if self.hold_after_home else "go"
 
     # ---- mechanics -----------------------------------------------------------------------------
     def _grasp(self, i: int) -> str | None:
@@ -166,7 +186,7 @@ class World:
 class MemSuiteEnv(gym.Env):
     """One task of the suite as a gymnasium environment (see ``himem.envs.make_env``)."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012 (gymnasium convention)
 
     def __init__(
         self,
@@ -180,6 +200,8 @@ class MemSuiteEnv(gym.Env):
         max_steps: int | None = None,
         max_step: float = 0.1,
         perturb: dict | None = None,
+        delay_mode: str = "wait",
+        hold_tolerance: float = 0.01,
     ):
         from himem.envs.memsuite.tasks import get_task
 
@@ -188,12 +210,18 @@ class MemSuiteEnv(gym.Env):
             raise ConfigError(f"env.image_size: expected 16..256 px, got {image_size}")
         if instruction_split not in ("train", "heldout", "all"):
             raise ConfigError(f"env.instruction_split: expected 'train', 'heldout' or 'all', got {instruction_split!r}")
+        if delay_mode not in ("wait", "distractor"):
+            raise ConfigError(f"env.delay_mode: expected 'wait' (hold still) or 'distractor' (press the side button), got {delay_mode!r}")
+        if delay_mode == "distractor" and self.task.memory == "markov":
+            raise ConfigError(f"env.delay_mode: task {task!r} has no cue to delay; use delay_mode='wait'")
+        self.delay_mode = delay_mode
+        self.hold_tolerance = float(hold_tolerance)  # |dx|,|dy|,|dz| up to this (m) count as "still" during a hold
         self.delay = self.task.default_delay if delay is None else int(delay)
         if self.delay < 0 or obs_steps < 1:
             raise ConfigError(f"env.delay must be >= 0 and obs_steps >= 1, got delay={self.delay}, obs_steps={obs_steps}")
         self.image_size, self.obs_steps, self.do_render = int(image_size), int(obs_steps), bool(render)
         self.instruction_split, self.max_step = instruction_split, float(max_step)
-        self.max_steps = int(max_steps or self.task.max_steps(self.delay))
+        self.max_steps = int(max_steps or self.task.max_steps(self.delay, delay_mode))
         self.perturb = dict(perturb or {})
         known = {"camera_offset", "light_scale", "table_rgba", "init_offset", "proprio_noise"}
         bad = set(self.perturb) - known
@@ -243,6 +271,7 @@ class MemSuiteEnv(gym.Env):
         """The settings that define this environment (stored with collected data and eval results)."""
         return {
             "task": self.task.name, "image_size": self.image_size, "cameras": self.cameras, "delay": self.delay,
+            "delay_mode": self.delay_mode, "hold_tolerance": self.hold_tolerance,
             "obs_steps": self.obs_steps, "instruction_split": self.instruction_split, "max_steps": self.max_steps,
             "max_step": self.max_step, "perturb": self.perturb, "render": self.do_render,
         }
@@ -263,8 +292,8 @@ class MemSuiteEnv(gym.Env):
             raise ConfigError(f"reset options 'cue': expected 0..{self.task.n_cues - 1} for {self.task.name}, got {cue}")
         homes = [np.array(h, float) for h in self.task.homes()]
         off = np.asarray(self.perturb.get("init_offset", (0.0, 0.0, 0.0)), float)
-        self.world = w = World(self.specs, self.arms, [h + off for h in homes])
-        w.start_hold(self.obs_steps + (self.delay if self.task.cue_at_start else 0))
+        self.world = w = World(self.specs, self.arms, [h + off for h in homes], self.delay, self.delay_mode)
+        w.start_hold(self.obs_steps)  # the observation phase: the robot must hold still
         fields = self.task.setup(w, layout_rng, self.cue, self)
         self.instruction = self.task.instruction(fields, text_rng, self.instruction_split)
         self.phase = -1
@@ -278,17 +307,15 @@ class MemSuiteEnv(gym.Env):
         a = np.asarray(action, float).reshape(self.arms, 4)
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action has NaN/inf: {action}")
-        moved = False
-        for arm, row in zip(w.arms, a):
-            new = quantize(np.clip(arm.pos + np.clip(row[:3], -self.max_step, self.max_step), WORKSPACE_LO, WORKSPACE_HI))
-            close = bool(row[3] > 0)
-            moved |= bool(np.any(new != arm.pos)) or close != arm.close
-            arm.pos, arm.close = new, close
-        was_hold = w.hold_left > 0
-        if was_hold:
+        if w.hold_left > 0:  # hold: the arms stay frozen; a real motion command or a grip change fails
+            moved = any(np.max(np.abs(row[:3])) > self.hold_tolerance or bool(row[3] > 0) != arm.close for arm, row in zip(w.arms, a))
             if moved:
                 w.fail("moved while the lamp was red (observation phase / delay)")
             w.hold_left -= 1
+        else:
+            for arm, row in zip(w.arms, a):
+                arm.pos = quantize(np.clip(arm.pos + np.clip(row[:3], -self.max_step, self.max_step), WORKSPACE_LO, WORKSPACE_HI))
+                arm.close = bool(row[3] > 0)
         if w.feedback_left > 0:
             w.feedback_left -= 1
         for i, arm in enumerate(w.arms):  # gripper
@@ -314,14 +341,25 @@ class MemSuiteEnv(gym.Env):
             near = [np.linalg.norm(arm.pos[:2] - o.pos[:2]) < S.BUTTON_HALF and arm.pos[2] < PRESS_Z for arm in w.arms]
             if any(near) and not o.down:
                 o.down = True
-                self.task.on_press(w, o.name)
+                if o.name != "side":
+                    self.task.on_press(w, o.name)
+                elif w.distract:
+                    w.distract = False
+                else:
+                    w.fail("pressed the side button while the lamp was not blue")
             elif o.down and all(np.linalg.norm(arm.pos[:2] - o.pos[:2]) >= S.BUTTON_HALF or arm.pos[2] > REARM_Z for arm in w.arms):
                 o.down = False
         w.t += 1
-        if w.hold_after_home > 0 and all(np.max(np.abs(arm.pos - h)) < HOME_TOL for arm, h in zip(w.arms, w.homes)):
-            if all(arm.holding is None for arm in w.arms):
-                w.start_hold(w.hold_after_home, hides_cue=True)
-                w.hold_after_home = 0
+        if self.task.cue_at_start and w.t == self.obs_steps:  # end of the observation phase
+            self.task.hide_cue(w)
+            w.begin_delay()
+        if w.delay_after_hold and w.hold_left == 0:
+            w.delay_after_hold = False
+            w.begin_delay()
+        home = all(np.max(np.abs(arm.pos - h)) < HOME_TOL and arm.holding is None for arm, h in zip(w.arms, w.homes))
+        if w.hold_after_home and home:
+            w.hold_after_home = False
+            w.begin_delay()
         self.task.on_step(w, self)
         self._sync()
         terminated = w.success or w.failure
@@ -341,7 +379,7 @@ class MemSuiteEnv(gym.Env):
         w = self.world
         return {
             "success": w.success, "is_success": w.success, "failure": w.failure, "failure_reason": w.failure_reason,
-            "phase": self.phase, "step": w.t, "hold": w.hold_left > 0, "lamp": w.lamp,
+            "phase": self.phase, "step": w.t, "hold": w.hold_left > 0, "lamp": w.lamp, "distract": w.distract,
             "cue_hidden": 0 <= w.cue_hidden_step <= w.t, "cue_hidden_step": w.cue_hidden_step,
             "cue": self.cue, "seed": self.seed_value,
         }
@@ -356,7 +394,9 @@ class MemSuiteEnv(gym.Env):
         for name, o in w.objs.items():
             d.mocap_pos[self._mocap[name]] = o.pos
             m.geom_rgba[self._geom[name]] = w.rgba[name]
-            if o.kind == "button":
+            if o.kind == "button":  # the cap carries the colour, the base is dark grey
+                m.geom_rgba[self._cap_geom[name]] = w.rgba[name]
+                m.geom_rgba[self._geom[name]] = (0.3, 0.3, 0.32, 1)
                 press = 0.018 if o.down else 0.028
                 d.mocap_pos[self._mocap[name + "_cap"]] = S.HIDDEN if o.hidden else o.pos + (0, 0, press)
             elif o.kind == "lamp":

@@ -34,7 +34,7 @@ COLORS: dict[str, tuple[float, float, float, float]] = {
 }
 GREY = (0.6, 0.6, 0.6, 1)
 LAMP_OFF = (0.25, 0.25, 0.25, 1)
-LAMP = {"hold": (0.95, 0.1, 0.1, 1), "go": (0.1, 0.9, 0.2, 1), "home": (0.95, 0.8, 0.1, 1)}
+LAMP = {"hold": (0.95, 0.1, 0.1, 1), "go": (0.1, 0.9, 0.2, 1), "home": (0.95, 0.8, 0.1, 1), "distract": (0.15, 0.35, 1.0, 1)}
 FEEDBACK = {"correct": (0.1, 0.9, 0.2, 1), "wrong": (0.9, 0.1, 0.8, 1)}
 
 
@@ -71,7 +71,7 @@ def _obj_xml(o: ObjSpec) -> str:
         body = f'<geom name="{n}" type="box" size="{BUTTON_HALF} {BUTTON_HALF} 0.01" pos="0 0 0.01" rgba=".3 .3 .3 1" {g}/>'
         cap = (
             f'<body name="{n}_cap" mocap="true" pos="{_rgba(HIDDEN)}">'
-            f'<geom name="{n}_cap" type="cylinder" size="{CAP_RADIUS} 0.008" rgba="{c}" {g}/></body>'
+            f'<geom name="{n}_cap" type="cylinder" size="{CAP_RADIUS} 0.01" rgba="{c}" {g}/></body>'
         )
         return f'<body name="{n}" mocap="true" pos="{_rgba(HIDDEN)}">{body}</body>{cap}'
     elif o.kind == "bin":
@@ -82,9 +82,9 @@ def _obj_xml(o: ObjSpec) -> str:
             for dx, dy, sx, sy in [(0, h, h, w), (0, -h, h, w), (h, 0, w, h), (-h, 0, w, h)]
         )
     elif o.kind == "lamp":
-        body = f'<geom name="{n}" type="cylinder" size="0.02 0.012" rgba="{c}" emission="0.6" {g}/>'
+        body = f'<geom name="{n}" type="cylinder" size="0.026 0.012" rgba="{c}" {g}/>'
     elif o.kind == "mark":  # a small square on the card's front face
-        body = f'<geom name="{n}" type="box" size="0.012 0.002 0.012" rgba="{c}" emission="0.3" {g}/>'
+        body = f'<geom name="{n}" type="box" size="0.012 0.002 0.012" rgba="{c}" {g}/>'
     elif o.kind == "card":  # an upright white card facing the front camera
         body = f'<geom name="{n}" type="box" size="0.09 0.004 0.045" rgba=".95 .95 .92 1" {g}/>'
     elif o.kind == "pedestal":
@@ -96,8 +96,8 @@ def _obj_xml(o: ObjSpec) -> str:
 
 def _arm_xml(a: int, wrist_cam: str, palm_rgba: str) -> str:
     g = 'contype="0" conaffinity="0"'
-    cam_pos = np.array([0.0, -0.08, 0.14])
-    xy = _lookat_xyaxes(cam_pos, (0.0, 0.02, -0.02), up=(0.0, 1.0, 0.0))
+    cam_pos = np.array([0.0, -0.1, 0.12])
+    xy = _lookat_xyaxes(cam_pos, (0.0, 0.05, -0.02), up=(0.0, 1.0, 0.0))
     return (
         f'<body name="ee{a}" mocap="true" pos="0 0 0.3">'
         f'<geom name="ee{a}_palm" type="box" size="0.058 0.014 0.008" pos="0 0 0.058" rgba="{palm_rgba}" {g}/>'
@@ -115,8 +115,8 @@ def _arm_xml(a: int, wrist_cam: str, palm_rgba: str) -> str:
 def build_xml(objects: list[ObjSpec], arms: int, perturb: dict | None = None) -> str:
     """The whole scene as an MJCF string; ``perturb`` may move the front camera or scale the light."""
     p = perturb or {}
-    cam_pos = np.array([0.0, -0.62, 0.52]) + np.asarray(p.get("camera_offset", (0.0, 0.0, 0.0)), float)
-    cam_target = np.array([0.0, 0.04, 0.0])
+    cam_pos = np.array([0.0, -0.52, 0.46]) + np.asarray(p.get("camera_offset", (0.0, 0.0, 0.0)), float)
+    cam_target = np.array([0.0, 0.05, -0.02])
     light = float(p.get("light_scale", 1.0))
     table = p.get("table_rgba", (0.62, 0.5, 0.38, 1))
     wrist = ["wrist"] if arms == 1 else ["wrist_left", "wrist_right"]
@@ -125,14 +125,16 @@ def build_xml(objects: list[ObjSpec], arms: int, perturb: dict | None = None) ->
     return f"""<mujoco model="memsuite">
   <compiler angle="radian"/>
   <option timestep="0.01"/>
+  <statistic extent="1" center="0 0 0.1"/>
   <visual>
     <global offwidth="256" offheight="256"/>
+    <map znear="0.01" zfar="40"/>
     <quality shadowsize="0" offsamples="0"/>
     <headlight ambient="{0.35 * light:.3f} {0.35 * light:.3f} {0.35 * light:.3f}" diffuse="{0.4 * light:.3f} {0.4 * light:.3f} {0.4 * light:.3f}" specular="0 0 0"/>
   </visual>
   <worldbody>
     <light name="top" pos="0.2 -0.3 1.5" dir="-0.1 0.2 -1" directional="true" diffuse="{d:.3f} {d:.3f} {d:.3f}" specular="0 0 0" castshadow="false"/>
-    <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.45" rgba=".22 .23 .26 1" contype="0" conaffinity="0"/>
+    <geom name="floor" type="plane" size="8 8 0.1" pos="0 0 -0.45" rgba=".22 .23 .26 1" contype="0" conaffinity="0"/>
     <geom name="table" type="box" pos="0 0.03 -0.02" size="0.42 0.3 0.02" rgba="{_rgba(table)}" contype="0" conaffinity="0"/>
     <camera name="front" pos="{cam_pos[0]:.4f} {cam_pos[1]:.4f} {cam_pos[2]:.4f}" xyaxes="{_lookat_xyaxes(cam_pos, cam_target)}" fovy="52"/>
     {"".join(_arm_xml(a, wrist[a], palm[a]) for a in range(arms))}

@@ -22,7 +22,7 @@ PERMS3 = list(itertools.permutations(range(3)))  # cue index -> permutation
 ROW_X = (-0.12, 0.0, 0.12)
 HOME = (0.0, -0.14, 0.16)
 HOMES2 = ((-0.18, -0.14, 0.16), (0.18, -0.14, 0.16))
-CARD_POS = (0.0, 0.24, 0.065)
+CARD_POS = (0.14, 0.24, 0.065)
 COLOR_NAMES = list(S.COLORS)
 
 
@@ -38,33 +38,43 @@ class Task:
     arms = 1
     description = ""
     n_cues = 1  # number of distinct cue values
-    default_delay = 10  # steps between the cue being hidden and the first step that needs it (hold)
-    cue_at_start = False  # the cue is shown during the observation phase (the hold then covers the delay too)
+    default_delay = 10  # hold steps after the cue is hidden, before anything may use it (delay_mode="wait")
+    cue_at_start = False  # the cue is shown during the observation phase and hidden (hide_cue) when it ends
     test_cues = (0, 1)  # two cue values whose expert actions differ (memory-property test)
     templates: tuple[str, ...] = ()
     base_steps = 60  # max_steps = base_steps + delay_factor * delay
 
     delay_factor = 1
 
-    def max_steps(self, delay: int) -> int:
-        return self.base_steps + self.delay_factor * delay
+    def max_steps(self, delay: int, delay_mode: str = "wait") -> int:
+        per_delay = delay if delay_mode == "wait" else max(delay, 14)  # a distractor press takes ~10 steps
+        return self.base_steps + self.delay_factor * per_delay
 
     def homes(self):
         return [HOME] if self.arms == 1 else list(HOMES2)
 
     def objects(self) -> list[S.ObjSpec]:
-        return [S.ObjSpec("lamp", "lamp", S.LAMP["go"]), S.ObjSpec("feedback", "lamp", S.LAMP_OFF)] + self.task_objects()
+        side = [S.ObjSpec("side", "button", S.LAMP["distract"])] if self.memory != "markov" else []
+        return [S.ObjSpec("lamp", "lamp", S.LAMP["go"]), S.ObjSpec("feedback", "lamp", S.LAMP_OFF)] + side + self.task_objects()
 
     def task_objects(self) -> list[S.ObjSpec]:
         return []
 
-    def base_setup(self, w) -> None:
-        w.place("lamp", (-0.27, 0.24, 0.012))
-        w.place("feedback", (0.27, 0.24, 0.012))
+    def base_setup(self, w, env) -> None:
+        w.place("lamp", (-0.26, 0.22, 0.012))
+        w.place("feedback", (0.27, 0.2, 0.012))
+        if "side" in w.objs:
+            if env.delay_mode == "distractor":
+                w.place("side", (-0.25, -0.17, 0.0))
+            else:
+                w.hide("side")
 
     def setup(self, w, rng, cue: int, env) -> dict:
-        self.base_setup(w)
+        self.base_setup(w, env)
         return self.layout(w, rng, cue, env)
+
+    def hide_cue(self, w) -> None:
+        """For ``cue_at_start`` tasks: hide the cue at the end of the observation phase."""
 
     def layout(self, w, rng, cue, env) -> dict:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -116,15 +126,15 @@ class ObserveAndPickUp(Task):
             else:
                 w.hide(f"cand{i}")
         w.s.n, w.s.target = n, cue % n
-        w.place("pedestal", (0.0, 0.2, 0.0))
-        w.place("target", (0.0, 0.2, 0.04 + S.BLOCK_HALF))
+        w.place("pedestal", (0.14, 0.2, 0.0))
+        w.place("target", (0.14, 0.2, 0.04 + S.BLOCK_HALF))
         _set_color(w, "target", colors[w.s.target])
         return {}
 
+    def hide_cue(self, w):
+        w.hide("target")
+
     def on_step(self, w, env):
-        if w.t == env.obs_steps:
-            w.hide("target")
-            w.cue_hidden_step = w.t
         a = w.held_by(f"cand{w.s.target}")
         if a is not None and w.arms[a].pos[2] > 0.1:
             w.succeed()
@@ -157,14 +167,13 @@ class PutBackBlock(Task):
     def layout(self, w, rng, cue, env):
         for i, x in enumerate(ROW_X):
             w.place(f"spot{i}", _jit(rng, (x, 0.1, 0.0005)))
-        w.place("mat", _jit(rng, (-0.06, -0.06, 0.0005)))
+        w.place("mat", _jit(rng, (-0.06, -0.03, 0.0005)))
         w.place("button", _jit(rng, (0.16, -0.06, 0.0)))
         color = COLOR_NAMES[int(rng.integers(len(COLOR_NAMES)))]
         _set_color(w, "block", color)
         w.s.orig, w.s.stage = cue, 0  # stage: 0 on its spot, 1 on the mat, 2 button pressed
         sp = w.objs[f"spot{cue}"].pos
         w.place("block", (sp[0], sp[1], S.BLOCK_HALF))
-        w.s.delay = env.delay
         return {"color": color}
 
     def on_release(self, w, arm, name):
@@ -173,7 +182,7 @@ class PutBackBlock(Task):
         if w.on_spot("block", "mat"):
             if s.stage == 0:
                 s.stage = 1
-                w.hold_when_home(s.delay)
+                w.hold_when_home()
         elif s.stage == 0 and spot == s.orig:
             pass  # put down where it was before moving it: no progress, no harm
         elif s.stage == 2 and spot == s.orig:
@@ -199,7 +208,7 @@ class SwapBlocks(Task):
     memory = "M1"
     description = "swap two blocks through the free one of 3 identical spots; every frame looks like a start state"
     n_cues = 2  # which initial configuration leads to the shared middle state (see layout)
-    base_steps = 90
+    base_steps = 120
     templates = (
         "swap the {a} and {b} blocks using the free spot",
         "exchange the positions of the {a} block and the {b} block through the empty spot",
@@ -224,7 +233,7 @@ class SwapBlocks(Task):
         start = {"A": r, "B": q} if cue == 0 else {"A": p, "B": r}
         w.s.start, w.s.goal = start, {"A": start["B"], "B": start["A"]}
         w.s.plan = [("A", p), ("B", r), ("A", q)] if cue == 0 else [("B", q), ("A", r), ("B", p)]
-        w.s.moves, w.s.picked_from, w.s.delay = 0, {}, env.delay
+        w.s.moves, w.s.picked_from = 0, {}
         for k in ("A", "B"):
             sp = w.objs[f"spot{start[k]}"].pos
             w.place(k, (sp[0], sp[1], S.BLOCK_HALF))
@@ -251,14 +260,14 @@ class SwapBlocks(Task):
         elif all(self._spot_of(w, k) == s.goal[k] for k in ("A", "B")):
             w.succeed()
         elif s.moves == 1:
-            w.hold_when_home(s.delay)
+            w.hold_when_home()
 
 
 class SwapBlocksBimanual(SwapBlocks):
     name = "swap_blocks_bimanual"
     arms = 2
     description = "two-arm swap_blocks: the left gripper moves one block, the right gripper the other"
-    base_steps = 100
+    base_steps = 120
     templates = tuple(t.replace("swap the", "with both grippers, swap the", 1) if i == 0 else t + " with both grippers"
                       for i, t in enumerate(SwapBlocks.templates))
 
@@ -269,7 +278,7 @@ class RearrangeBlocks(Task):
     description = "a card shows a colour order, then goes blank; after the delay put the 3 blocks on the 3 mats in that order"
     n_cues = 6  # permutation shown on the card
     cue_at_start = True
-    base_steps = 100
+    base_steps = 120
     templates = (
         "put the blocks on the mats in the order shown on the card",
         "arrange the blocks on the mats, left to right, as the card showed",
@@ -299,11 +308,9 @@ class RearrangeBlocks(Task):
             _set_color(w, f"mark{i}", colors[w.s.perm[i]])
         return {}
 
-    def on_step(self, w, env):
-        if w.t == env.obs_steps:
-            for i in range(3):
-                w.hide(f"mark{i}")
-            w.cue_hidden_step = w.t
+    def hide_cue(self, w):
+        for i in range(3):
+            w.hide(f"mark{i}")
 
     def on_release(self, w, arm, name):
         s, b = w.s, int(name[-1])
@@ -362,11 +369,9 @@ class PressButton(Task):
                 w.hide(f"mark{i}")
         return {"color": color}
 
-    def on_step(self, w, env):
-        if w.t == env.obs_steps:
-            for i in range(4):
-                w.hide(f"mark{i}")
-            w.cue_hidden_step = w.t
+    def hide_cue(self, w):
+        for i in range(4):
+            w.hide(f"mark{i}")
 
     def on_press(self, w, name):
         s = w.s
@@ -386,7 +391,7 @@ class CoverBlocks(Task):
     description = "cover 3 blocks with cups from left to right, then (after the delay) uncover them in a stated colour order"
     n_cues = 6  # permutation of the colours over the 3 positions
     test_cues = (0, 3)
-    base_steps = 140
+    base_steps = 210
     templates = (
         "cover the blocks with the cups from left to right, then uncover the {c0}, {c1} and {c2} blocks in that order",
         "put a cup over each block going left to right, then lift the cups off the {c0}, the {c1} and then the {c2} block",
@@ -410,7 +415,7 @@ class CoverBlocks(Task):
             w.place(f"block{i}", (ROW_X[i] + jit[i, 0], -0.05 + jit[i, 1], S.BLOCK_HALF))
             w.place(f"cup{i}", (ROW_X[i] + jit[3 + i, 0], 0.12 + jit[3 + i, 1], S.CUP_HALF_H))
         w.s.cup_home = [w.objs[f"cup{i}"].pos.copy() for i in range(3)]
-        w.s.stated, w.s.covered, w.s.uncovered, w.s.stage, w.s.delay = stated, [None] * 3, [], "cover", env.delay
+        w.s.stated, w.s.covered, w.s.uncovered, w.s.stage = stated, [None] * 3, [], "cover"
         return {"c0": stated[0], "c1": stated[1], "c2": stated[2]}
 
     def _block_under(self, w, cup):
@@ -445,7 +450,7 @@ class CoverBlocks(Task):
             s.covered[j] = name
             if all(c is not None for c in s.covered):
                 s.stage = "uncover"
-                w.hold_when_home(s.delay)
+                w.hold_when_home()
         elif j is not None:
             w.fail("covered a block again while uncovering")
         elif len(s.uncovered) == 3:
@@ -460,7 +465,7 @@ class BlocksRankingTry(Task):
     test_cues = (0, 2)  # differ on the first trial
     default_delay = 6
     delay_factor = 7
-    base_steps = 230
+    base_steps = 260
     FLASH = 2
     templates = (
         "find the right order of the blocks on the mats by trial; green means correct, magenta means take it back",
@@ -482,7 +487,7 @@ class BlocksRankingTry(Task):
             w.place(f"slot{i}", _jit(rng, (ROW_X[i], 0.1, 0.0005), 0.008))
         s = w.s
         s.correct, s.filled, s.tried = PERMS3[cue], [None] * 3, [set() for _ in range(3)]
-        s.pending, s.fb_on, s.delay = None, False, env.delay
+        s.pending = None
         s.home = {f"block{i}": w.objs[f"block{i}"].pos.copy() for i in range(3)}
         return {}
 
@@ -516,15 +521,68 @@ class BlocksRankingTry(Task):
             s.tried[c].add(b)
             s.pending = b
             w.show_feedback("wrong", self.FLASH)
-        s.fb_on = True
-        w.start_hold(self.FLASH + s.delay)
+        w.hold_then_delay(self.FLASH)  # the feedback is the cue: hold while it shows, then the delay
 
-    def on_step(self, w, env):
+
+class BatteryTry(Task):
+    name = "battery_try"
+    memory = "Mn"
+    description = "find which of 3 identical holders powers the battery by trial (lamp green/magenta), then press the button"
+    n_cues = 3  # the working holder
+    default_delay = 8
+    delay_factor = 3
+    base_steps = 150
+    FLASH = 2
+    templates = (
+        "try the battery in the holders until the lamp turns green, then press the button",
+        "find the holder that works for the battery by trying them, then push the button",
+        "put the battery into holders one by one until it lights green, then press the button",
+        "test the holders with the battery; when the lamp shows green, press the button",
+        "search for the working holder by inserting the battery, then confirm with the button",
+        "insert the battery into each holder in turn until one works, then hit the button",
+    )
+
+    def task_objects(self):
+        return [S.ObjSpec("battery", "block", (0.85, 0.55, 0.2, 1))] + [
+            S.ObjSpec(f"holder{i}", "spot", (0.2, 0.25, 0.55, 1)) for i in range(3)] + [S.ObjSpec("done", "button", (0.97, 0.97, 0.97, 1))]
+
+    def layout(self, w, rng, cue, env):
+        for i in range(3):
+            w.place(f"holder{i}", _jit(rng, (ROW_X[i], 0.1, 0.0005), 0.008))
+        w.place("battery", _jit(rng, (float(rng.choice([-0.1, 0.0])), -0.07, S.BLOCK_HALF), 0.01))
+        w.place("done", _jit(rng, (0.17, -0.07, 0.0), 0.01))
+        w.s.correct, w.s.tried, w.s.found = cue, set(), False
+        w.s.start = w.objs["battery"].pos.copy()
+        return {}
+
+    def on_grasp(self, w, arm, name):
+        if w.s.found:
+            w.fail("took the battery out of the working holder")
+
+    def on_release(self, w, arm, name):
         s = w.s
-        if s.fb_on and w.feedback_left == 0:
-            s.fb_on = False
-            if w.cue_hidden_step < 0:
-                w.cue_hidden_step = w.t
+        h = next((i for i in range(3) if w.on_spot("battery", f"holder{i}")), None)
+        if h is None:
+            if np.linalg.norm(w.objs["battery"].pos[:2] - s.start[:2]) >= 0.02:
+                w.fail("put the battery somewhere other than a holder or its start place")
+            return
+        if h in s.tried:
+            w.fail(f"tried holder {h} again, which already failed")
+            return
+        if h == s.correct:
+            s.found = True
+            w.show_feedback("correct", self.FLASH)
+        else:
+            s.tried.add(h)
+            w.show_feedback("wrong", self.FLASH)
+        w.hold_then_delay(self.FLASH)  # the feedback is the cue: hold while it shows, then the delay
+
+    def on_press(self, w, name):
+        if w.s.found and not w.waiting:
+            w.succeed()
+        else:
+            w.fail("pressed the button before the battery was in the working holder" if not w.s.found else
+                   "pressed the button before the lamp turned green")
 
 
 # ---------------------------------------------------------------------------------------------- Markov
@@ -601,7 +659,7 @@ class PressSingleButton(Task):
 
 
 _TASKS = {t.name: t for t in (ObserveAndPickUp, PutBackBlock, SwapBlocks, RearrangeBlocks, PressButton, CoverBlocks,
-                              BlocksRankingTry, PickPlace, PressSingleButton, SwapBlocksBimanual)}
+                              BlocksRankingTry, BatteryTry, PickPlace, PressSingleButton, SwapBlocksBimanual)}
 
 
 def get_task(name: str) -> Task:

@@ -1,0 +1,47 @@
+"""``himem collect`` into a store (2 workers) and ``himem eval`` on disjoint seeds."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+pytest.importorskip("mujoco")
+
+from himem.cli.main import main as cli
+from himem.data.store import EpisodeStore
+
+pytestmark = pytest.mark.sim
+
+
+def test_collect_then_eval(tmp_path, capsys):
+    out = tmp_path / "store"
+    rc = cli(["collect", "--task", "press_button", "--episodes", "3", "--out", str(out), "--workers", "2", "--image-size", "24", "--delay", "3", "--delay-mode", "distractor"])
+    assert rc == 0
+    store = EpisodeStore(out)
+    assert len(store) == 3 and store.cameras == {"front": (24, 24), "wrist": (24, 24)}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes_stored"] == 3 and summary["expert_success_rate"] == 1.0
+    assert summary["mean_episode_length"] > 10 and summary["seconds_per_episode"] > 0
+    ep = store.read_episode(0)
+    T = ep.length
+    assert len(ep.metadata["phase"]) == T and len(ep.metadata["segment"]) == T
+    assert ep.action_mask[:-1].all() and not ep.action_mask[-1]
+    assert ep.metadata["phase_names"][ep.metadata["phase"][0]] == "observe"
+    assert np.all(np.diff(ep.metadata["segment"]) >= 0)
+    assert ep.instruction and ep.task == "press_button"
+    assert ep.metadata["env"]["delay_mode"] == "distractor" and "distract" in ep.metadata["phase_names"]
+    assert ep.metadata["phase_names"].index("distract") in ep.metadata["phase"]
+    # re-creating the store without --append is refused
+    assert cli(["collect", "--task", "press_button", "--episodes", "1", "--out", str(out), "--workers", "1", "--image-size", "24"]) == 1
+
+    res_path = tmp_path / "eval.json"
+    rc = cli(["eval", "--policy", "expert", "--task", "press_button", "--episodes", "3", "--image-size", "24", "--out", str(res_path)])
+    assert rc == 0
+    res = json.loads(res_path.read_text())
+    assert res["success_rate"] == 1.0 and res["policy"] == "expert" and res["env"]["image_size"] == 24
+    assert not set(res["seeds"]) & set(summary["seeds_stored"])
+    assert "95% Wilson CI" in capsys.readouterr().out
