@@ -1,0 +1,49 @@
+"""``himem quickstart --out DIR``: the main job on the built-in suite, resumable after a kill."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "collect, train all stages and ablations, evaluate, write DIR/report.md and DIR/results.json"
+CONFIG_OVERRIDES = True
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from himem.quickstart.run import DEFAULT_TASKS, DEFAULT_VARIANTS, VARIANTS
+
+    p.add_argument("--out", default="runs/quickstart", help="output directory (re-run the same command to resume)")
+    p.add_argument("--preset", default="cpu", help="config preset (default: cpu)")
+    p.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma list of suite tasks")
+    p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"comma list from {', '.join(VARIANTS)}")
+    p.add_argument("--episodes", type=int, default=None, help="demonstrations per task (default 60; --full 200)")
+    p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task and variant (default 30; --full 100)")
+    p.add_argument("--videos", type=int, default=2, help="mp4 rollouts per task and variant")
+    p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
+    p.add_argument("--full", action="store_true", help="every task and every ablation, 100 evaluation episodes (hours on a CPU)")
+    p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
+
+
+def main(args: argparse.Namespace) -> int:
+    from himem.quickstart.run import VARIANTS, QuickstartOptions, run_quickstart
+
+    if args.full:
+        from himem.envs import TASKS
+
+        tasks = tuple(t for t, spec in TASKS.items() if getattr(spec, "arms", 1) == 1)
+        variants = tuple(VARIANTS)
+    else:
+        tasks = tuple(t for t in args.tasks.split(",") if t)
+        variants = tuple(v for v in args.variants.split(",") if v)
+    opts = QuickstartOptions(
+        out=Path(args.out), preset=args.preset, tasks=tasks, variants=variants,
+        episodes=args.episodes or (200 if args.full else 60), eval_episodes=args.eval_episodes or (100 if args.full else 30),
+        videos=args.videos, workers=args.workers, overrides=list(args.overrides) + list(getattr(args, "extra_overrides", [])),
+    )
+    from himem.envs import get_task
+
+    for t in opts.tasks:
+        get_task(t)  # did-you-mean on a typo before anything runs
+    report = run_quickstart(opts)
+    print(f"done: {report}")
+    return 0

@@ -1,0 +1,222 @@
+"""The quickstart pipeline, one resumable step at a time.
+
+``DIR/data`` (one store, all tasks) -> ``DIR/run/flow`` -> ``DIR/run/stage1`` -> ``DIR/run/latents`` ->
+``DIR/run/stage2`` + ``DIR/run/skills`` -> ``DIR/run/stage3*`` (one per variant) -> ``DIR/eval/*.json`` ->
+``DIR/report.md`` + ``DIR/results.json``.
+
+Every finished step leaves a marker in ``DIR/.done/``; re-running the same command after a kill skips
+finished steps and resumes the interrupted one from its newest checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from himem.config import HiMemConfig, apply_overrides, get_preset, to_dict
+from himem.data.store import atomic_write_text
+from himem.errors import ConfigError
+
+DEFAULT_TASKS = ("observe_and_pick_up", "put_back_block", "press_button", "pick_place")
+
+# variant name -> (config overrides, stage-3 run-dir name); all variants share data, Stage I and steps.
+VARIANTS: dict[str, list[str]] = {
+    "himem": [],
+    "no_memory": ["memory.enabled=false"],
+    "no_stage2": ["memory.ablation=no_stage2"],
+    "dense_history": ["memory.mode=dense"],
+}
+DEFAULT_VARIANTS = ("himem", "no_memory")
+
+
+@dataclass
+class QuickstartOptions:
+    out: Path  # output directory
+    preset: str = "cpu"  # config preset for all stages
+    tasks: tuple[str, ...] = DEFAULT_TASKS  # suite tasks (one shared multi-task store)
+    variants: tuple[str, ...] = DEFAULT_VARIANTS  # stage-3 variants to train and evaluate
+    episodes: int = 60  # demonstrations per task
+    eval_episodes: int = 30  # closed-loop evaluation episodes per task and variant
+    videos: int = 2  # mp4 rollouts per task and variant
+    workers: int = 2  # worker processes for collection and evaluation
+    image_size: int = 64  # rendered frame size
+    overrides: list[str] = field(default_factory=list)  # extra config overrides (key=value)
+    progress: bool = True
+
+    def __post_init__(self):
+        unknown = [v for v in self.variants if v not in VARIANTS]
+        if unknown:
+            from himem.config.base import closest
+
+            raise ConfigError(f"--variants: unknown variant {unknown[0]!r}{closest(unknown[0], list(VARIANTS))}; valid: {', '.join(VARIANTS)}")
+        if "himem" not in self.variants or "no_memory" not in self.variants:
+            raise ConfigError("--variants must include himem and no_memory (the report compares them)")
+        if self.episodes < 2 or self.eval_episodes < 1:
+            raise ConfigError(f"--episodes must be >= 2 and --eval-episodes >= 1, got {self.episodes}, {self.eval_episodes}")
+
+
+def _say(msg: str) -> None:
+    print(f"[quickstart {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+class Pipeline:
+    def __init__(self, opts: QuickstartOptions):
+        self.o = opts
+        self.out = Path(opts.out)
+        self.data = self.out / "data"
+        self.run = self.out / "run"
+        self.done = self.out / ".done"
+        self.done.mkdir(parents=True, exist_ok=True)
+        self.timings: dict[str, float] = {}
+        cfg = get_preset(opts.preset)
+        self.cfg: HiMemConfig = apply_overrides(cfg, [f"data.store={self.data}", f"data.image_size={opts.image_size}", *opts.overrides])
+
+    def step(self, name: str, fn: Callable[[], Any]) -> Any:
+        marker = self.done / name
+        if marker.exists():
+            _say(f"{name}: done already, skipping")
+            return json.loads(marker.read_text() or "null")
+        _say(f"{name} ...")
+        t0 = time.time()
+        res = fn()
+        self.timings[name] = time.time() - t0
+        atomic_write_text(marker, json.dumps(res, default=str))
+        _say(f"{name}: finished in {self.timings[name]:.0f} s")
+        return res
+
+    def variant_cfg(self, variant: str) -> HiMemConfig:
+        return apply_overrides(self.cfg, VARIANTS[variant]) if VARIANTS[variant] else self.cfg
+
+    # ---- steps -------------------------------------------------------------------------------
+    def collect(self) -> dict:
+        from himem.cli.collect import collect
+
+        sums = {}
+        for k, task in enumerate(self.o.tasks):
+            sums[task] = self.step(f"collect_{task}", lambda task=task, k=k: collect(
+                task, self.o.episodes, self.data, workers=self.o.workers, seed_start=100_000 * k, append=True,
+                progress=self.o.progress, image_size=self.o.image_size, cameras=list(self.cfg.data.cameras)))
+        return sums
+
+    def flow(self) -> None:
+        from himem.flow.cache import compute_cache
+
+        self.step("flow", lambda: (compute_cache(self.data, self.run / "flow", self.cfg.flow, progress=self.o.progress), None)[1])
+
+    def stage1(self) -> None:
+        from himem.stages import stage1
+
+        self.step("stage1", lambda: str(stage1.train(self.cfg, self.run, resume=True, progress=self.o.progress)))
+        self.step("extract_latents", lambda: str(stage1.extract_latents(self.cfg, self.run, progress=self.o.progress)))
+
+    def stage2(self) -> None:
+        from himem.stages import stage2
+
+        self.step("stage2", lambda: str(stage2.train(self.cfg, self.run, resume=True, progress=self.o.progress)))
+
+    def stage3(self) -> dict[str, str]:
+        from himem.stages import stage3
+
+        out = {}
+        for v in self.o.variants:
+            out[v] = self.step(f"stage3_{v}", lambda v=v: str(stage3.train(self.variant_cfg(v), self.run, resume=True, progress=self.o.progress)))
+        return out
+
+    def evaluate(self, ckpts: dict[str, str]) -> dict[str, dict[str, dict]]:
+        from himem.eval import evaluate
+
+        res: dict[str, dict[str, dict]] = {}
+        for task in self.o.tasks:
+            res[task] = {}
+            for v, ck in ckpts.items():
+                path = self.out / "eval" / f"{task}__{v}.json"
+
+                def run(task=task, v=v, ck=ck, path=path):
+                    r = evaluate(ck, task, self.o.eval_episodes, workers=self.o.workers, videos=self.o.videos,
+                                 video_dir=self.out / "videos" / f"{task}__{v}", trace=True, progress=self.o.progress,
+                                 image_size=self.o.image_size)
+                    atomic_write_text(path, json.dumps(r, indent=2, default=str))
+                    return str(path)
+
+                self.step(f"eval_{task}__{v}", run)
+                res[task][v] = json.loads(path.read_text())
+        return res
+
+
+def run_quickstart(opts: QuickstartOptions) -> Path:
+    """Run every step (skipping finished ones); returns the report path."""
+    from himem.envs import TASKS
+    from himem.quickstart.report import write_report
+
+    t0 = time.time()
+    p = Pipeline(opts)
+    prev = p.done / "wall_seconds"  # wall time of earlier, interrupted invocations
+    p.collect()
+    p.flow()
+    p.stage1()
+    p.stage2()
+    ckpts = p.stage3()
+    evals = p.evaluate(ckpts)
+    wall = time.time() - t0 + (float(prev.read_text()) if prev.exists() else 0.0)
+    results: dict[str, Any] = {"tasks": {}, "wall_seconds": wall, "config": to_dict(p.cfg),
+                               "quickstart": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(opts).items()},
+                               "step_seconds": p.timings}
+    media: dict[str, list[str]] = {"Rollout videos": [], "Memory-write timelines": [], "Skill segmentation": []}
+    for task, per in evals.items():
+        t = {"memory": TASKS[task].memory, "episodes": opts.eval_episodes, "success": {}, "ci95": {}, "mean_length": {}, "latency_ms": {}}
+        for v, r in per.items():
+            s = r["summary"]
+            t["success"][v] = s["success_rate"]
+            t["ci95"][v] = s.get("ci95")
+            t["mean_length"][v] = s.get("mean_length")
+            t["latency_ms"][v] = s.get("latency_ms", {}).get("mean") if isinstance(s.get("latency_ms"), dict) else s.get("latency_ms")
+            media["Rollout videos"] += [str(x) for x in r.get("videos", [])]
+        results["tasks"][task] = t
+    media["Memory-write timelines"] = _memory_timelines(p, evals)
+    media["Skill segmentation"] = sorted(str(x) for x in (p.out / "plots").glob("segments_*.png"))
+    notes = [f"{len(opts.tasks)} tasks x {opts.episodes} demonstrations; {opts.eval_episodes} evaluation episodes per task and variant "
+             "on seeds disjoint from the demonstrations."]
+    atomic_write_text(prev, str(wall))
+    report = write_report(p.out, results, media, notes)
+    _say(f"report: {report}")
+    return report
+
+
+def _memory_timelines(p: Pipeline, evals: dict) -> list[str]:
+    """One plot per task: the full policy's gate values and writes over its first traced episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    out = []
+    for task, per in evals.items():
+        r = per.get("himem", {})
+        eps = [e for e in r.get("episodes", []) if e.get("trace")]
+        if not eps:
+            continue
+        tr = eps[0]["trace"]
+        fig, ax = plt.subplots(figsize=(7, 2.2))
+        for key in ("write_gate", "read_gate", "boundary_prob"):
+            vals = [x.get(key) for x in tr] if isinstance(tr, list) else tr.get(key)
+            if vals is not None and any(v is not None for v in vals):
+                ax.plot([np.nan if v is None else v for v in vals], label=key)
+        writes = [i for i, x in enumerate(tr) if (x.get("memory_write") if isinstance(tr, list) else False)] if isinstance(tr, list) else \
+            [i for i, w in enumerate(tr.get("memory_write", [])) if w]
+        for i in writes:
+            ax.axvline(i, color="k", alpha=0.4, lw=1)
+        ax.set_title(f"{task}: memory writes (vertical lines) and gates, seed {eps[0].get('seed')}", fontsize=9)
+        ax.set_xlabel("step")
+        ax.set_ylim(-0.05, 1.05)
+        ax.legend(fontsize=7, loc="upper right")
+        fig.tight_layout()
+        path = p.out / "plots" / f"memory_{task}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        out.append(str(path))
+    return out
