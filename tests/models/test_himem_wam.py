@@ -2,10 +2,10 @@
 
 import pytest
 import torch
+from himem_standins import make_batch, make_model, tiny_cfg
 
 from himem import constants as C
 from himem.errors import DataError
-from himem_standins import make_batch, make_model, tiny_cfg
 
 
 def visible_memory(model, std=0.5):
@@ -155,10 +155,10 @@ def test_action_loss_ignores_unlabelled_and_padded_steps():
     m = make_model(cfg).eval()
     b = make_batch(cfg, B=2, L=16, valid=[16, 10])
     with torch.no_grad():
-        l1, m1 = m(b)
+        _, m1 = m(b)
         b[C.ACTIONS][1, 10:] = 100.0  # padding
         b[C.ACTIONS][0, 1] = 100.0  # unlabelled step
-        l2, m2 = m(b)
+        _, m2 = m(b)
     torch.testing.assert_close(m1["loss/act"], m2["loss/act"])
 
 
@@ -169,3 +169,34 @@ def test_missing_source_is_a_clear_error():
     del b[C.LATENT_L]
     with pytest.raises(DataError, match="latent.low"):
         m(b)
+
+
+@pytest.mark.parametrize("obs_tokens", [False, True])
+def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_tokens):
+    pytest.importorskip("himem.models.encoder")
+    pytest.importorskip("himem.models.planner")
+    pytest.importorskip("himem.models.executor")
+    import dataclasses
+
+    from himem.models.himem_wam import HiMemWAM, ModelSpec
+
+    cfg = tiny_cfg(max_tokens=3)
+    cfg.policy = dataclasses.replace(cfg.policy, planner_obs_tokens=obs_tokens)
+    spec = ModelSpec(proprio_dim=3, action_dim=2, latent_dim=cfg.tokenizer.latent_dim, skill_dim=cfg.skills.skill_dim)
+    torch.manual_seed(0)
+    m = visible_memory(HiMemWAM(cfg, spec)).eval()  # default_submodules: the real encoder / planner / executor
+    b = make_batch(cfg, B=2, L=20, valid=[20, 13], boundary_every=2)
+    with torch.no_grad():
+        for teacher in (True, False):
+            p, _, stats = m.run_parallel(b, teacher=teacher)
+            s, _ = m.run_sequential(b, teacher=teacher)
+            assert stats.get("mem/unconverged", torch.tensor(0.0)).item() == 0.0
+            assert_outputs_equal(p, s, atol=1e-4)
+        b2 = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in b.items()}
+        b2[C.OBS_IMAGES][:, 8:] = torch.rand_like(b2[C.OBS_IMAGES][:, 8:])
+        p2, _, _ = m.run_parallel(b2, teacher=False)
+        p1, _, _ = m.run_parallel(b, teacher=False)
+    torch.testing.assert_close(p1.act.actions[:, :8], p2.act.actions[:, :8], atol=1e-6, rtol=0)
+    loss, _ = m.train()(b)
+    loss.backward()
+    assert torch.isfinite(loss) and m.encoder.vision is not None

@@ -54,7 +54,7 @@ def test_parallel_equals_sequential_with_compression(n_max):
     w = torch.rand(B, T, generator=torch.Generator().manual_seed(1)) < 0.5
     w[2] = False  # one episode never writes
     par = m.read_parallel(x, g, w)
-    seq, st, sizes = run_sequential(m, x, g, w)
+    seq, _, sizes = run_sequential(m, x, g, w)
     for k in ("c_m", "alpha_r", "x_tilde"):
         torch.testing.assert_close(par.__dict__[k], seq[k], atol=1e-5, rtol=1e-5)
     assert torch.equal(par.bank_size, seq["bank_size"])
@@ -146,3 +146,12 @@ def test_config_validation_names_the_field():
         MemoryConfig(decoder="flow")
     with pytest.raises(ConfigError, match="memory.attn_dim"):
         MemoryConfig(heads=3, attn_dim=16)
+
+
+def test_gate_loss_positive_weight():
+    logit = torch.zeros(1, 4)
+    b = torch.tensor([[1.0, 0.0, 0.0, 0.0]])
+    m = torch.ones(1, 4, dtype=torch.bool)
+    l1, _ = gate_loss(logit, torch.zeros(1, 4), b, m, m, 0.0, 0.0, pos_weight=1.0)
+    l4, _ = gate_loss(logit, torch.zeros(1, 4), b, m, m, 0.0, 0.0, pos_weight=4.0)
+    torch.testing.assert_close(l4, l1 * (4 + 3) / 4)  # every term is log 2; the positive one counts 4x

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "models"))
-from himem_standins import make_model, standin_submodules, tiny_cfg  # noqa: E402
+from himem_standins import make_model, standin_submodules, tiny_cfg
 
-from himem.errors import ConfigError, DataError  # noqa: E402
-from himem.policies.base import Policy  # noqa: E402
-from himem.policies.himem_policy import HiMemPolicy  # noqa: E402
+from himem.errors import ConfigError, DataError
+from himem.policies.base import Policy
+from himem.policies.himem_policy import HiMemPolicy
 
 P, A = 3, 2
 STATS = {"proprio": {"mean": [0.1, -0.2, 0.3], "std": [1.0, 2.0, 0.5]},
@@ -56,7 +56,8 @@ def test_is_a_policy_and_save_load_gives_identical_actions(tmp_path):
     assert a1.shape == (30, A) and a1.dtype == np.float32
 
 
-@pytest.mark.parametrize("kw", [{"n_action_steps": 1}, {}, {"temporal_ensemble": 0.01}, {"update_memory": "on_query"}])
+@pytest.mark.parametrize("kw", [{"n_action_steps": 1}, {"n_action_steps": 4}, {"temporal_ensemble": 0.01},
+                                {"n_action_steps": 3, "update_memory": "on_query"}])
 def test_causality_future_frames_never_change_earlier_actions(kw):
     pol = make_policy(**kw)
     obs = episode(T=30)
@@ -80,7 +81,9 @@ def test_reset_clears_memory_and_replays_identically():
 
 
 def test_queue_executes_the_chunk_and_unnormalizes():
-    pol = make_policy()
+    assert make_policy().n_action_steps == 1  # the config default (memory.n_action_steps)
+    pol = make_policy(n_action_steps=4)
+    assert pol.n_action_steps == 4 == pol.chunk
     obs = episode(T=8)
     pol.reset()
     chunk = pol.predict_action_chunk(obs[0])
@@ -132,3 +135,31 @@ def test_from_pretrained_refuses_a_non_stage3_checkpoint(tmp_path):
     (d / "config.json").write_text("{}")
     with pytest.raises(DataError, match="not a Stage III"):
         HiMemPolicy.from_pretrained(d)
+
+
+def test_save_load_with_the_stage2_modules(tmp_path):
+    pytest.importorskip("himem.models.encoder")
+    from himem.models.himem_wam import HiMemWAM, ModelSpec
+
+    cfg = tiny_cfg(max_tokens=3)
+    torch.manual_seed(0)
+    m = HiMemWAM(cfg, ModelSpec(proprio_dim=P, action_dim=A, latent_dim=cfg.tokenizer.latent_dim, skill_dim=cfg.skills.skill_dim))
+    torch.nn.init.normal_(m.memory.w_m.weight, std=0.5)
+    pol = HiMemPolicy(m, cfg, STATS, n_action_steps=2)
+    obs = episode(T=12)
+    a1 = rollout(pol, obs)
+    pol.save_pretrained(tmp_path / "ck")
+    pol2 = HiMemPolicy.from_pretrained(tmp_path / "ck", n_action_steps=2)
+    np.testing.assert_array_equal(a1, rollout(pol2, obs))
+
+
+def test_plot_memory_trace(tmp_path):
+    from himem.policies.himem_policy import plot_memory_trace
+
+    pol = make_policy(n_action_steps=1)
+    rollout(pol, episode(T=20))
+    p = plot_memory_trace(pol.memory_trace, tmp_path / "trace.png", eta=pol.cfg.memory.write_threshold)
+    assert p.exists() and p.stat().st_size > 1000
+    abl = make_policy(enabled=False)
+    with pytest.raises(DataError, match="no memory"):
+        plot_memory_trace(abl.memory_trace, tmp_path / "x.png")

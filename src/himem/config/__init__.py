@@ -6,6 +6,7 @@ its per-preset values (``PRESETS``), so a preset is assembled here without one g
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 
@@ -93,4 +94,4 @@ def get_preset(name: str) -> HiMemConfig:
     """A fresh copy of a named preset; unknown names get a one-line did-you-mean error."""
     if name not in _PRESETS:
         raise ConfigError(f"unknown preset {name!r}{closest(name, PRESET_NAMES)}; valid presets: {', '.join(PRESET_NAMES)}")
-    return _PRESETS[name]()
+    return copy.deepcopy(_PRESETS[name]())  # section PRESETS are shared objects: never hand them out

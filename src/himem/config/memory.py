@@ -23,7 +23,8 @@ class MemoryConfig:
     gate_hidden: int = 64  # hidden width of the gate MLPs G_r, G_w and of the token network Gamma_psi
     write_threshold: float = 0.5  # eta: a step writes when alpha^w > eta (after warmup and at inference)
     teacher_warmup_steps: int = 100  # optimizer steps of teacher-forced writes (b_bar = 1, gamma^teach); 0 = none
-    fixed_point_iters: int = 16  # after warmup: max no-grad Jacobi passes to resolve the write flags/tokens exactly
+    fixed_point_iters: int = 16  # after warmup: max no-grad Jacobi passes that resolve the write flags/tokens
+    fixed_point_tol: float = 1e-6  # stop the passes when no write flag changed and max |delta gamma| <= tol
     grad_unroll: int = 2  # after warmup: passes run with grad on top of the fixed point (>= 2 lets Gamma_psi learn)
     # ---- action decoder D_act(Z^l, x~) -------------------------------------------------------------------------
     decoder: str = "deterministic"  # "deterministic" (L2 loss) or "gmm" (Gaussian-mixture NLL, stochastic policy)
@@ -32,6 +33,10 @@ class MemoryConfig:
     gmm_components: int = 4  # mixture components per action step (decoder="gmm")
     gmm_min_std: float = 1e-3  # floor on the mixture std (normalized action units), keeps the NLL bounded
     sample_actions: bool = False  # gmm at inference: sample (True) or take the mean of the most likely component
+    n_action_steps: int = 1  # inference: actions executed from each predicted chunk before re-planning (1..K; 0 = K).
+    #                          The model runs every step anyway (to keep the bank as in training), so 1 costs nothing
+    #                          and reacts at once to cues such as the suite's hold lamp
+    temporal_ensemble: float = -1.0  # inference: ACT temporal-ensembling weight m (e.g. 0.01); < 0 = off
     # ---- Stage III loss weights (Eq. app_ft_loss, app_gate_loss) -----------------------------------------------
     alpha_h: float = 0.1  # alpha_h: weight of L_plan (skill latent MSE, auxiliary)
     alpha_l: float = 0.1  # alpha_l: weight of L_exec (latent chunk MSE, auxiliary)
@@ -39,7 +44,12 @@ class MemoryConfig:
     alpha_m: float = 0.1  # alpha_m: weight of L_gate
     lambda_r: float = 0.01  # lambda_r: L1 sparsity on the read gate alpha^r inside L_gate
     lambda_w: float = 0.01  # lambda_w: L1 sparsity on the write gate alpha^w inside L_gate
+    gate_pos_weight: float = 4.0  # BCE weight of boundary steps in L_gate (boundaries are ~1 in 10-20 steps; a missed
+    #                               write loses an event, an extra one costs a slot); 1.0 = the paper's plain BCE
     init_from_stage2: bool = True  # initialise encoder/planner/executor from RUN/stage2 when it exists
+    freeze_encoder: bool = False  # keep the (Stage II) encoder E_theta frozen in Stage III; the paper fine-tunes it
+    cache_features: bool = True  # with freeze_encoder and the small planner: encode every frame once before training
+    #                              and train on the cached x_t (and tokens), without loading images (10-50x cheaper steps)
 
     def __post_init__(self):
         check(self.token_dim >= 1, "memory.token_dim", f"expected >= 1, got {self.token_dim}")
@@ -51,13 +61,16 @@ class MemoryConfig:
         check(0.0 < self.write_threshold < 1.0, "memory.write_threshold", f"eta must be in (0, 1), got {self.write_threshold}")
         check(self.teacher_warmup_steps >= 0, "memory.teacher_warmup_steps", f"expected >= 0, got {self.teacher_warmup_steps}")
         check(self.fixed_point_iters >= 0, "memory.fixed_point_iters", f"expected >= 0, got {self.fixed_point_iters}")
+        check(self.fixed_point_tol >= 0, "memory.fixed_point_tol", f"expected >= 0, got {self.fixed_point_tol}")
         check(self.grad_unroll >= 1, "memory.grad_unroll", f"expected >= 1, got {self.grad_unroll}")
         check(self.decoder in ("deterministic", "gmm"), "memory.decoder",
               f"expected 'deterministic' or 'gmm', got {self.decoder!r}")
         check(self.decoder_hidden >= 1, "memory.decoder_hidden", f"expected >= 1, got {self.decoder_hidden}")
         check(self.decoder_layers >= 1, "memory.decoder_layers", f"expected >= 1, got {self.decoder_layers}")
         check(self.gmm_components >= 1, "memory.gmm_components", f"expected >= 1, got {self.gmm_components}")
+        check(self.n_action_steps >= 0, "memory.n_action_steps", f"expected >= 0 (0 = the chunk length K), got {self.n_action_steps}")
         check(self.gmm_min_std > 0, "memory.gmm_min_std", f"expected > 0, got {self.gmm_min_std}")
+        check(self.gate_pos_weight > 0, "memory.gate_pos_weight", f"expected > 0 (1 = plain BCE), got {self.gate_pos_weight}")
         for name in ("alpha_h", "alpha_l", "alpha_b", "alpha_m", "lambda_r", "lambda_w"):
             v = getattr(self, name)
             check(v >= 0, f"memory.{name}", f"loss weights must be >= 0, got {v}")
@@ -67,6 +80,9 @@ _tiny = MemoryConfig(token_dim=16, max_tokens=4, heads=2, attn_dim=16, gate_hidd
                      fixed_point_iters=8, decoder_hidden=32, decoder_layers=1, gmm_components=2)
 PRESETS = {
     "tiny": _tiny,
+    # cpu: the encoder is fine-tuned as in the paper (memory tasks need L_act to shape what the tokens store). A step
+    # costs ~0.6 s at 32 px (B=16, whole 27-step episodes) but ~10 s at 64 px with 55-step windows on 2 cores;
+    # memory.freeze_encoder=true (frozen, cached Stage II encoder) brings that to ~0.25-0.8 s.
     "cpu": MemoryConfig(token_dim=64, max_tokens=8, heads=2, attn_dim=64, gate_hidden=64, teacher_warmup_steps=500,
                         decoder_hidden=128, decoder_layers=2),
     "paper": MemoryConfig(token_dim=256, max_tokens=16, heads=8, attn_dim=256, gate_hidden=256, teacher_warmup_steps=5000,

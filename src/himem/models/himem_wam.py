@@ -20,10 +20,12 @@ carried across the window (the bank starts empty at the window start; windows ar
   tokens of step t depend on the bank at t, i.e. on earlier flags and tokens. We solve this causal recursion by a
   Jacobi fixed-point iteration of the parallel pass (no grad; start from the teacher bank): pass i recomputes all
   flags/tokens from pass i-1's. Step t only reads steps tau < t, so once the first j writes are right they stay
-  right; the iteration reaches the exact sequential result after at most (number of writes + 1) passes and we
-  stop as soon as a pass changes nothing (bit-exact: masked slots contribute exact zeros). The encoder runs once;
-  each pass re-runs only memory/planner/executor/gates. ``memory.fixed_point_iters`` caps the passes; the metric
-  ``mem/unconverged`` is 1 when the cap was hit (then later steps are approximate). On top of the fixed point,
+  right, so the iteration reaches the sequential result after at most (number of writes + 1) passes. In practice
+  the tokens contract much faster (measured: flags settle in ~3 passes, tokens to 1e-6 in ~6, on 200-step
+  episodes with ~100 writes), so we stop when a pass flips no write flag and moves no token by more than
+  ``memory.fixed_point_tol``. The encoder runs once; each pass re-runs only memory/planner/executor/gates.
+  ``memory.fixed_point_iters`` caps the passes; the metric ``mem/unconverged`` is 1 when the cap was hit (then
+  the parallel pass differs from the sequential one by ``mem/fixed_point_residual``). On top of the fixed point,
   ``memory.grad_unroll`` passes run with grad (truncated backprop through memory: gradient reaches the last
   grad_unroll - 1 write levels; >= 2 lets Gamma_psi learn from downstream losses after warmup).
 * ``memory.enabled = False`` (the --no-memory ablation): c^m = 0, x~ = x, no bank, no gates, no L_gate.
@@ -33,8 +35,9 @@ The warmup step counter comes from the Trainer's ``on_step(step)`` hook (optimiz
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any, Callable
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -45,6 +48,9 @@ from himem.data.sampler import chunk_targets
 from himem.errors import DataError
 from himem.models.action_decoder import ActionDecoder, ActionOutput, masked_mean
 from himem.models.memory import GatedMemory, MemoryState, gate_loss, masked_mean_pool
+
+OBS_FEATURES = "observation.features"  # (B, T, D) cached encoder output x_t (frozen encoder; see stage3.FeatureSource)
+OBS_FEATURE_TOKENS = "observation.feature_tokens"  # (B, T, V+2, D) cached encoder tokens (planner_obs_tokens)
 
 
 @dataclass
@@ -60,7 +66,7 @@ class ModelSpec:
         return torch.tensor([getattr(self, f.name) for f in fields(self)], dtype=torch.long)
 
     @classmethod
-    def from_tensor(cls, t: Tensor) -> "ModelSpec":
+    def from_tensor(cls, t: Tensor) -> ModelSpec:
         return cls(*[int(v) for v in t.tolist()])
 
 
@@ -116,11 +122,19 @@ class HiMemWAM(nn.Module):
         self.memory = GatedMemory(cfg.memory, d, spec.skill_dim, spec.latent_dim) if cfg.memory.enabled else None
         self.action_decoder = ActionDecoder(cfg.memory, spec.latent_dim, d, spec.action_dim, cfg.data.chunk)
         self.register_buffer("model_spec", spec.as_tensor())  # persisted: rebuild without the store
+        if cfg.memory.freeze_encoder:
+            self.encoder.requires_grad_(False)  # the Trainer optimizes only parameters that require grad
         self._step = 0  # optimizer step (Trainer.on_step); < teacher_warmup_steps = teacher-forced memory
 
     # ---- training-step hook -----------------------------------------------------------------------------------
     def on_step(self, step: int) -> None:
         self._step = int(step)
+
+    def train(self, mode: bool = True) -> HiMemWAM:
+        super().train(mode)
+        if self.mcfg.freeze_encoder:
+            self.encoder.eval()
+        return self
 
     @property
     def teacher_forcing(self) -> bool:
@@ -163,20 +177,23 @@ class HiMemWAM(nn.Module):
     # ---- batch -> targets ----------------------------------------------------------------------------------------
     def _targets(self, batch: dict) -> dict[str, Any]:
         K = self.chunk
-        images = _require(batch, C.OBS_IMAGES, "camera frames")
-        L = images.shape[1]
+        if C.OBS_IMAGES not in batch and OBS_FEATURES not in batch:
+            _require(batch, C.OBS_IMAGES, "camera frames")
+        L = batch[C.PAD_MASK].shape[1]
         if L < K:
             raise DataError(f"batch: window length {L} < chunk K={K}; use WindowDataset(length=data.window + K - 1)")
         W = L - K + 1
         pad = batch[C.PAD_MASK].bool()
         act, act_mask = chunk_targets(batch[C.ACTIONS], batch[C.ACTIONS_MASK].bool() & pad, K)  # (B,W,K,A), (B,W,K)
         zl = _require(batch, C.LATENT_L, "Stage I latents Z^l")
-        zl_chunk, zl_mask = chunk_targets(zl, batch[f"{C.LATENT_L}_mask"].bool() & pad, K)  # (B,W,K,D_l), (B,W,K)
+        zl_valid = batch[f"{C.LATENT_L}_mask"].bool() & pad  # (B, L): z^l_t exists (t <= T-2) and inside
+        zl_chunk, zl_mask = chunk_targets(zl, zl_valid, K)  # (B,W,K,D_l), (B,W,K)
+        zl_mask = zl_mask & zl_valid[:, :W, None]  # as Stage II: a step without its own transition has no latent target
         step = pad[:, :W]  # (B, W) decision step inside the episode
         return {
             "W": W,
-            "obs": {C.OBS_IMAGES: images[:, :W], C.OBS_PROPRIO: batch[C.OBS_PROPRIO][:, :W],
-                    C.OBS_INSTRUCTION: batch[C.OBS_INSTRUCTION]},
+            "obs": {k: batch[k][:, :W] for k in (C.OBS_IMAGES, C.OBS_PROPRIO, OBS_FEATURES, OBS_FEATURE_TOKENS) if k in batch}
+            | {C.OBS_INSTRUCTION: batch[C.OBS_INSTRUCTION]},
             "step": step,
             "act": act, "act_mask": act_mask,
             "zl": zl_chunk, "zl_mask": zl_mask,
@@ -187,6 +204,31 @@ class HiMemWAM(nn.Module):
         }
 
     def encode(self, obs: dict) -> Tensor:
+        """x = E(o, p, l): (B, T, D). With policy.planner_obs_tokens the encoder tokens are added to obs for the planner.
+
+        Cached features (obs[OBS_FEATURES], frozen encoder only) are used as they are.
+        """
+        if OBS_FEATURES in obs:
+            if not self.mcfg.freeze_encoder:
+                raise DataError("batch carries cached encoder features but memory.freeze_encoder=false; the encoder would "
+                                "not be trained: set memory.freeze_encoder=true or memory.cache_features=false")
+            if getattr(self.cfg.policy, "planner_obs_tokens", False):
+                from himem.models.planner import OBS_TOKENS
+
+                obs[OBS_TOKENS] = _require(obs, OBS_FEATURE_TOKENS, "cached encoder tokens for planner_obs_tokens")
+            return obs[OBS_FEATURES]
+        if self.mcfg.freeze_encoder:
+            with torch.no_grad():
+                return self._encode(obs)
+        return self._encode(obs)
+
+    def _encode(self, obs: dict) -> Tensor:
+        if getattr(self.cfg.policy, "planner_obs_tokens", False):
+            from himem.models.planner import OBS_TOKENS
+
+            x, tokens = self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), return_tokens=True)
+            obs[OBS_TOKENS] = tokens  # (B, T, V+2, D)
+            return x
         return self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]))  # (B, T, D)
 
     # ---- parallel training pass ---------------------------------------------------------------------------------
@@ -205,13 +247,15 @@ class HiMemWAM(nn.Module):
             return out, tg, stats
         # after warmup: Jacobi fixed point of (flags, tokens), then grad_unroll passes with grad
         gamma, written = t_gamma.detach(), t_written
-        iters, converged = 0, False
+        iters, converged, residual = 0, False, float("inf")
         with torch.no_grad():
             xd = x.detach()
             for iters in range(1, self.mcfg.fixed_point_iters + 1):
                 o = self._pass(xd, tg["obs"], gamma, written)
                 new_written = o.written & tg["step"]
-                converged = bool(torch.equal(new_written, written) and torch.equal(o.gamma, gamma))
+                flips = int((new_written != written).sum())
+                residual = float((o.gamma - gamma).abs().max()) if gamma.numel() else 0.0
+                converged = flips == 0 and residual <= self.mcfg.fixed_point_tol
                 gamma, written = o.gamma, new_written
                 if converged:
                     break
@@ -222,6 +266,7 @@ class HiMemWAM(nn.Module):
             gamma, written = out.gamma, out.written
         stats["mem/fixed_point_iters"] = torch.tensor(float(iters))
         stats["mem/unconverged"] = torch.tensor(0.0 if converged or self.mcfg.fixed_point_iters == 0 else 1.0)
+        stats["mem/fixed_point_residual"] = torch.tensor(residual if self.mcfg.fixed_point_iters else 0.0)
         return out, tg, stats
 
     def loss(self, out: PassOutput, tg: dict) -> tuple[Tensor, dict[str, Tensor]]:
@@ -230,13 +275,15 @@ class HiMemWAM(nn.Module):
         l_act = self.action_decoder.loss(out.act, tg["act"], tg["act_mask"])
         l_plan = masked_mean((out.z_h - tg["zh"]).pow(2).mean(-1), tg["zh_mask"])  # Eq. app_plan_loss
         l_exec = masked_mean((out.z_l - tg["zl"]).pow(2).mean(-1), tg["zl_mask"])  # Eq. app_exec_loss (valid suffix)
-        bce = F.binary_cross_entropy_with_logits(out.b_logit, tg["b"], reduction="none")
-        l_bd = masked_mean(bce, tg["b_mask"])  # Eq. app_bd_loss
+        pw = torch.tensor(float(getattr(self.cfg.policy, "boundary_pos_weight", 1.0)), device=out.b_logit.device)
+        bce = F.binary_cross_entropy_with_logits(out.b_logit, tg["b"], pos_weight=pw, reduction="none")
+        l_bd = masked_mean(bce, tg["b_mask"])  # Eq. app_bd_loss, positives weighted exactly as in Stage II
         loss = l_act + m.alpha_h * l_plan + m.alpha_l * l_exec + m.alpha_b * l_bd
         metrics = {"loss/act": l_act.detach(), "loss/plan": l_plan.detach(), "loss/exec": l_exec.detach(),
                    "loss/bd": l_bd.detach()}
         if self.memory is not None:
-            l_gate, gm = gate_loss(out.write_logit, out.alpha_r, tg["b"], tg["b_mask"], tg["step"], m.lambda_r, m.lambda_w)
+            l_gate, gm = gate_loss(out.write_logit, out.alpha_r, tg["b"], tg["b_mask"], tg["step"], m.lambda_r, m.lambda_w,
+                                   pos_weight=m.gate_pos_weight)
             loss = loss + m.alpha_m * l_gate
             sm = tg["step"].float()
             metrics.update(gm)
@@ -260,14 +307,14 @@ class HiMemWAM(nn.Module):
         return self.memory.init_state(batch, device=device)
 
     def step(self, obs: dict, state: MemoryState | None, teacher: dict | None = None,
-             valid: Tensor | None = None) -> PassOutput:
+             valid: Tensor | None = None, x: Tensor | None = None) -> PassOutput:
         """One decision step: obs with (B, 1, ...) tensors -> PassOutput with T = 1; writes into ``state``.
 
         ``teacher`` (tests / the sequential reference of the parallel pass): {"zh": (B,1,D_h), "zl": (B,1,K,D_l),
         "zl_mask": (B,1,K), "write": (B,)} writes gamma^teach where write is set instead of using alpha^w > eta.
-        ``valid`` (B,) bool: steps outside an episode (padding) never write.
+        ``valid`` (B,) bool: steps outside an episode (padding) never write. ``x`` (B, 1, D): a precomputed encoding.
         """
-        x = self.encode(obs)  # (B, 1, D)
+        x = self.encode(obs) if x is None else x  # (B, 1, D)
         if self.memory is None:
             return self._no_memory_pass(x, obs)
         r = self.memory.read_step(x[:, 0], state)
@@ -283,22 +330,26 @@ class HiMemWAM(nn.Module):
         self.memory.write_step(state, gamma, write, alpha_r=r.alpha_r, alpha_w=torch.sigmoid(out.write_logit[:, 0]))
         return out
 
-    def run_sequential(self, batch: dict, teacher: bool | None = None) -> tuple[PassOutput, dict]:
-        """The step-by-step reference of run_parallel on the same window (a Python loop over time)."""
+    def run_sequential(self, batch: dict, teacher: bool | None = None, batched_encoder: bool = False) -> tuple[PassOutput, dict]:
+        """The step-by-step reference of run_parallel on the same window (a Python loop over time).
+
+        ``batched_encoder``: encode all steps in one call first (x_t does not depend on memory), loop only over the
+        memory recurrence; otherwise every step runs the whole model, as the deployed policy does.
+        """
         tg = self._targets(batch)
         teacher = self.teacher_forcing if teacher is None else teacher
-        images = tg["obs"][C.OBS_IMAGES]
-        B, W = images.shape[:2]
-        state = self.init_state(B, device=images.device)
+        B, W = tg["step"].shape
+        state = self.init_state(B, device=tg["step"].device)
+        x_all = self.encode(tg["obs"]) if batched_encoder else None  # (adds the planner tokens to tg["obs"])
         outs = []
         for t in range(W):
-            obs = {C.OBS_IMAGES: images[:, t : t + 1], C.OBS_PROPRIO: tg["obs"][C.OBS_PROPRIO][:, t : t + 1],
-                   C.OBS_INSTRUCTION: tg["obs"][C.OBS_INSTRUCTION]}
+            obs = {k: (v[:, t : t + 1] if torch.is_tensor(v) else v) for k, v in tg["obs"].items()}
             te = None
             if teacher and self.memory is not None:
                 te = {"zh": tg["zh"][:, t : t + 1], "zl": tg["zl"][:, t : t + 1], "zl_mask": tg["zl_mask"][:, t : t + 1],
                       "write": (tg["b"][:, t] > 0.5) & tg["b_mask"][:, t]}
-            outs.append(self.step(obs, state, teacher=te, valid=tg["step"][:, t]))
+            x_t = None if x_all is None else x_all[:, t : t + 1]
+            outs.append(self.step(obs, state, teacher=te, valid=tg["step"][:, t], x=x_t))
         return stack_outputs(outs), tg
 
 

@@ -79,7 +79,7 @@ class MemoryState:
     write_log: list[Tensor] = field(default_factory=list)
 
     @classmethod
-    def empty(cls, batch: int, max_tokens: int, token_dim: int, device=None, dtype=torch.float32) -> "MemoryState":
+    def empty(cls, batch: int, max_tokens: int, token_dim: int, device=None, dtype=torch.float32) -> MemoryState:
         return cls(
             tokens=torch.zeros(batch, max_tokens, token_dim, device=device, dtype=dtype),
             count=torch.zeros(batch, dtype=torch.long, device=device),
@@ -164,7 +164,7 @@ class GatedMemory(nn.Module):
         summary; n_evicted (B, T) long. With n_t = writes at tau < t and r_tau the write rank of tau,
         e_t = n_t - (N_max - 1) if n_t > N_max else 0, raw = written & tau < t & r_tau >= e_t, evict = ... & r_tau < e_t.
         """
-        B, T = written.shape
+        T = written.shape[1]
         n_max = self.cfg.max_tokens
         w = written.long()
         n_before = torch.cumsum(w, 1) - w  # (B, T) writes at tau < t; also the 0-based rank of a write at tau
@@ -282,15 +282,18 @@ def masked_mean_pool(z: Tensor, mask: Tensor | None = None) -> Tensor:
 
 
 def gate_loss(write_logit: Tensor, alpha_r: Tensor, boundary: Tensor, bce_mask: Tensor, step_mask: Tensor,
-              lambda_r: float, lambda_w: float) -> tuple[Tensor, dict[str, Tensor]]:
+              lambda_r: float, lambda_w: float, pos_weight: float = 1.0) -> tuple[Tensor, dict[str, Tensor]]:
     """L_gate (Eq. app_gate_loss) = mean_t [BCE(alpha^w_t, b_bar_t) + lambda_r |alpha^r_t| + lambda_w |alpha^w_t|].
 
     write_logit, alpha_r, boundary: (B, T); bce_mask (B, T) bool: b_bar_t labelled; step_mask (B, T) bool: step inside
     the episode (the L1 terms are averaged over these). Both gates are sigmoids, so |alpha| = alpha. Empty masks give 0.
+    ``pos_weight`` weights the positive (boundary) terms of the BCE; 1 is the paper's plain BCE.
     """
     alpha_w = torch.sigmoid(write_logit)
     bm, sm = bce_mask.to(write_logit.dtype), step_mask.to(write_logit.dtype)
-    bce = (F.binary_cross_entropy_with_logits(write_logit, boundary.to(write_logit.dtype), reduction="none") * bm).sum()
+    pw = torch.tensor(float(pos_weight), dtype=write_logit.dtype, device=write_logit.device)
+    bce = F.binary_cross_entropy_with_logits(write_logit, boundary.to(write_logit.dtype), pos_weight=pw, reduction="none")
+    bce = (bce * bm).sum()
     bce = bce / bm.sum().clamp(min=1.0)
     l1_r = (alpha_r.abs() * sm).sum() / sm.sum().clamp(min=1.0)
     l1_w = (alpha_w.abs() * sm).sum() / sm.sum().clamp(min=1.0)

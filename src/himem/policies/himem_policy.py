@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import json
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -49,7 +50,11 @@ class HiMemPolicy:
         from himem.data.normalize import Normalizer
 
         K = cfg.data.chunk
-        n_action_steps = K if n_action_steps is None else int(n_action_steps)
+        if n_action_steps is None:  # the config's inference defaults (memory.n_action_steps, memory.temporal_ensemble)
+            n_action_steps = cfg.memory.n_action_steps or K
+            if temporal_ensemble is None and cfg.memory.temporal_ensemble >= 0:
+                temporal_ensemble = cfg.memory.temporal_ensemble
+        n_action_steps = int(n_action_steps)
         if not 1 <= n_action_steps <= K:
             raise ConfigError(f"n_action_steps: expected 1..K={K} (the chunk length), got {n_action_steps}")
         if update_memory not in ("every_step", "on_query"):
@@ -69,7 +74,7 @@ class HiMemPolicy:
     # ---- loading / saving --------------------------------------------------------------------------------------
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str = "cpu", submodules_fn: Callable | None = None,
-                        **kwargs) -> "HiMemPolicy":
+                        **kwargs) -> HiMemPolicy:
         """Load from a checkpoint dir (model.safetensors, config.json, norm_stats.json) or a run dir (newest one).
 
         ``submodules_fn(cfg, spec) -> {"encoder", "planner", "executor"}`` overrides the Stage II modules (tests).
@@ -85,7 +90,8 @@ class HiMemPolicy:
         spec = ModelSpec.from_tensor(state["model_spec"])
         model = HiMemWAM(cfg, spec, (submodules_fn or default_submodules)(cfg, spec))
         model.load_state_dict(state)
-        return cls(model, cfg, stats, device=device, seed=cfg.seed, **kwargs)
+        kwargs.setdefault("seed", cfg.seed)
+        return cls(model, cfg, stats, device=device, **kwargs)
 
     def save_pretrained(self, path: str | Path) -> Path:
         """Write model.safetensors, config.json and norm_stats.json into ``path`` (atomic files)."""
@@ -169,7 +175,7 @@ class HiMemPolicy:
         st = self.state
         if st is None:
             return {"enabled": np.array(False)}
-        cat = lambda xs: torch.cat(xs).numpy() if xs else np.zeros(0, np.float32)  # noqa: E731
+        cat = lambda xs: torch.cat(xs).numpy() if xs else np.zeros(0, np.float32)
         written = cat(st.write_log).astype(bool)
         n = int(st.count[0])
         return {
@@ -183,3 +189,37 @@ class HiMemPolicy:
             "slot_steps": st.slot_steps[0, :n].cpu().numpy(),  # step each slot was written (summary: newest folded)
             "evicted": np.array(int(st.evicted[0])),  # tokens folded into the summary slot
         }
+
+
+def plot_memory_trace(trace: dict[str, np.ndarray], path: str | Path, eta: float | None = None, title: str = "") -> Path:
+    """Plot a ``HiMemPolicy.memory_trace``: read/write gates, write events and |M_t| over the episode (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not bool(trace.get("enabled", False)):
+        raise DataError("memory_trace: this policy has no memory (trained with --no-memory); nothing to plot")
+    t = np.arange(trace["alpha_w"].shape[0])
+    fig, (a0, a1) = plt.subplots(2, 1, figsize=(8, 4), sharex=True)
+    a0.plot(t, trace["alpha_r"], label="read gate alpha^r")
+    a0.plot(t, trace["alpha_w"], label="write gate alpha^w")
+    if eta is not None:
+        a0.axhline(eta, color="gray", ls="--", lw=0.8, label="eta")
+    for s in trace["write_steps"]:
+        a0.axvline(s, color="tab:red", alpha=0.25, lw=1)
+    a0.set_ylim(-0.02, 1.02)
+    a0.legend(loc="upper right", fontsize=7)
+    a1.step(t, trace["bank_size"], where="post")
+    a1.set_ylabel("|M_t|")
+    a1.set_xlabel("model step")
+    if title:
+        a0.set_title(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(path)
+    return path

@@ -1,0 +1,231 @@
+"""Stage III: fine-tune the full policy with the gated memory on action-labelled demonstrations (Eq. app_ft_loss).
+
+Run layout (one experiment root RUN)::
+
+    RUN/latents/         Z^l from Stage I (supervision of L_exec and of gamma^teach)
+    RUN/skills/          unfolded skill labels zbar^h, b_bar from Stage II (L_plan, L_bd, L_gate, teacher writes)
+    RUN/stage2/          Stage II LatentPolicy checkpoint: initialises encoder.*, planner.*, executor.*
+    RUN/stage3/          this stage (memory.enabled = true)
+    RUN/stage3_no_memory/  the --no-memory ablation (memory.enabled = false), everything else equal
+
+Training items are windows of ``data.window`` decision steps plus K - 1 steps of action/latent targets
+(``data.window = 0``: whole episodes, one window per episode). The bank is empty at each window start and carried
+across the window. For the first ``memory.teacher_warmup_steps`` optimizer steps the writes are teacher-forced
+(b_bar, gamma^teach); then they come from alpha^w > eta (see ``himem.models.himem_wam``). The Trainer tells the
+model the optimizer step through ``model.on_step(step)``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from himem import constants as C
+from himem.config import HiMemConfig, to_dict
+from himem.data.store import EpisodeStore
+from himem.errors import DataError, StaleCacheError
+
+STAGE_PREFIXES = ("encoder.", "planner.", "executor.")  # submodules initialised from RUN/stage2
+
+
+def stage_dir(cfg: HiMemConfig, run: str | os.PathLike) -> Path:
+    """RUN/stage3, or RUN/stage3_no_memory for the --no-memory ablation."""
+    return Path(run) / ("stage3" if cfg.memory.enabled else "stage3_no_memory")
+
+
+class _KeyView:
+    """One key of a multi-key label source, as a PerStepSource."""
+
+    def __init__(self, labels, key: str):
+        self.labels, self.key = labels, key
+
+    def read(self, episode_index: int, start: int, stop: int) -> np.ndarray:
+        return np.asarray(self.labels.read_key(self.key, episode_index, start, stop))
+
+
+def skill_sources(labels) -> dict:
+    """{C.BOUNDARY: ..., C.LATENT_H: ...} PerStepSources from Stage II's SkillLabelSource."""
+    if hasattr(labels, "sources"):
+        return dict(labels.sources())
+    if hasattr(labels, "read_key"):
+        return {k: _KeyView(labels, k) for k in (C.BOUNDARY, C.LATENT_H)}
+    raise DataError(f"{type(labels).__name__}: expected a SkillLabelSource with sources() or read_key(key, ep, start, stop)")
+
+
+def default_sources(cfg: HiMemConfig, run: Path, store: EpisodeStore) -> dict:
+    """Z^l (Stage I) and the unfolded skill labels (Stage II), checked fresh against the store."""
+    from himem.stages.stage1 import LatentSource
+
+    lat = LatentSource(run / "latents", in_memory=cfg.data.in_memory)
+    lat.check(store)
+    if lat.latent_dim != cfg.tokenizer.latent_dim:
+        raise StaleCacheError(f"latents {run / 'latents'} have D_l={lat.latent_dim} but tokenizer.latent_dim="
+                              f"{cfg.tokenizer.latent_dim}; use the preset the tokenizer was trained with or re-extract")
+    try:
+        from himem.stages.stage2 import SkillLabelSource
+    except ImportError as e:
+        raise DataError(f"Stage II is not available in this install ({e}); Stage III needs RUN/skills") from None
+    labels = SkillLabelSource(run / "skills")
+    if hasattr(labels, "check"):
+        labels.check(store)
+    return {C.LATENT_L: lat, **skill_sources(labels)}
+
+
+class FeatureSource:
+    """Cached x_t = E(o_t, p_t, l) (and tokens) of every step, from a frozen encoder: a PerStepSource, T rows.
+
+    Frames and proprio go through the sampler's own transforms (``frames_to_tensor``, ``Normalizer``), so the cached
+    features are exactly what the encoder would compute on a training batch (tested).
+    """
+
+    def __init__(self, encoder, store: EpisodeStore, cameras, image_size: int, stats: dict | None, episodes,
+                 tokens: bool = False, batch_steps: int = 64, progress: bool = False):
+        import torch
+
+        from himem.data.normalize import Normalizer
+        from himem.data.transforms import frames_to_tensor
+
+        norm = Normalizer(stats)
+        self.x: dict[int, np.ndarray] = {}
+        self.tok: dict[int, np.ndarray] = {}
+        device = next(encoder.parameters()).device
+        was_training = encoder.training
+        encoder.eval()
+        it = episodes
+        if progress:
+            from tqdm.auto import tqdm
+
+            it = tqdm(episodes, desc="stage3/encode", unit="ep")
+        with torch.no_grad():
+            for i in it:
+                ep = store.read_episode(i, cameras=cameras)
+                frames = np.stack([ep.images[c] for c in cameras], axis=1)  # (T, V, H, W, 3)
+                prop = norm.normalize(C.PROPRIO, ep.proprio).astype(np.float32)
+                xs, ts = [], []
+                for a in range(0, ep.length, batch_steps):
+                    img = frames_to_tensor(frames[a : a + batch_steps], image_size)[None].to(device)  # (1, n, V, 3, S, S)
+                    p = torch.from_numpy(prop[a : a + batch_steps])[None].to(device)
+                    if tokens:
+                        x, tk = encoder(img, p, [ep.instruction], return_tokens=True)
+                        ts.append(tk[0].float().cpu().numpy())
+                    else:
+                        x = encoder(img, p, [ep.instruction])
+                    xs.append(x[0].float().cpu().numpy())
+                self.x[i] = np.concatenate(xs)
+                if tokens:
+                    self.tok[i] = np.concatenate(ts)
+        encoder.train(was_training)
+
+    def sources(self) -> dict:
+        from himem.models.himem_wam import OBS_FEATURE_TOKENS, OBS_FEATURES
+
+        out = {OBS_FEATURES: _ArraySource(self.x)}
+        if self.tok:
+            out[OBS_FEATURE_TOKENS] = _ArraySource(self.tok)
+        return out
+
+
+class _ArraySource:
+    def __init__(self, arrays: dict[int, np.ndarray]):
+        self.arrays = arrays
+
+    def read(self, episode_index: int, start: int, stop: int) -> np.ndarray:
+        return self.arrays[int(episode_index)][max(0, start) : max(0, stop)]
+
+
+def use_feature_cache(cfg: HiMemConfig) -> bool:
+    """Cached features need a frozen encoder and a planner that reads no raw images (the small one)."""
+    return cfg.memory.freeze_encoder and cfg.memory.cache_features and getattr(cfg.policy, "planner", "small") == "small"
+
+
+def window_length(cfg: HiMemConfig, store: EpisodeStore, episodes) -> int:
+    """L = W + K - 1: W decision steps plus the K - 1 steps the last chunk's targets reach."""
+    W = cfg.data.window or max(store.info(i).length for i in episodes)
+    return W + cfg.data.chunk - 1
+
+
+def build_dataset(cfg: HiMemConfig, store: EpisodeStore, stats: dict, episodes, sources: dict, load_images: bool = True):
+    from himem.data.sampler import WindowDataset
+
+    return WindowDataset(store, cfg.data.cameras, length=window_length(cfg, store, episodes), image_size=cfg.data.image_size,
+                         stats=stats, episodes=episodes, sources=sources, in_memory=cfg.data.in_memory,
+                         starts="all" if cfg.data.window > 0 else "episode", load_images=load_images)
+
+
+def build_model(cfg: HiMemConfig, store: EpisodeStore, submodules_fn: Callable | None = None):
+    from himem.models.himem_wam import HiMemWAM, ModelSpec, default_submodules
+
+    spec = ModelSpec(proprio_dim=store.proprio_dim, action_dim=store.action_dim, latent_dim=cfg.tokenizer.latent_dim,
+                     skill_dim=cfg.skills.skill_dim)
+    return HiMemWAM(cfg, spec, (submodules_fn or default_submodules)(cfg, spec))
+
+
+def init_from_stage2(model, stage2_dir: str | os.PathLike) -> list[str]:
+    """Copy encoder.* / planner.* / executor.* weights from the Stage II checkpoint by name; returns the keys loaded."""
+    from himem.train.checkpoint import load_checkpoint
+
+    state, _, _ = load_checkpoint(stage2_dir)
+    own = model.state_dict()
+    take = {k: v for k, v in state.items() if k.startswith(STAGE_PREFIXES)}
+    missing = [k for k in own if k.startswith(STAGE_PREFIXES) and k not in take]
+    if missing or not take:
+        raise DataError(f"Stage II checkpoint {stage2_dir} does not match this model (missing {missing[:3] or 'all keys'}); "
+                        "train Stage II with the same preset/overrides, or set memory.init_from_stage2=false")
+    bad = [k for k, v in take.items() if k in own and own[k].shape != v.shape]
+    if bad:
+        raise DataError(f"Stage II checkpoint {stage2_dir}: {bad[0]} has shape {tuple(take[bad[0]].shape)}, this model "
+                        f"{tuple(own[bad[0]].shape)}; use the Stage II preset/overrides")
+    model.load_state_dict({k: v for k, v in take.items() if k in own}, strict=False)
+    return sorted(take)
+
+
+def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progress: bool = True,
+          stop_at: int | None = None, sources: dict | None = None, submodules_fn: Callable | None = None) -> Path:
+    """Fine-tune into RUN/stage3 (or RUN/stage3_no_memory); returns the final checkpoint directory.
+
+    ``sources`` / ``submodules_fn`` replace the Stage I/II sources and modules (tests).
+    """
+    from himem.data.normalize import load_or_compute_stats
+    from himem.stages.stage1 import split_episodes
+    from himem.train.loop import Trainer
+    from himem.train.seed import seed_everything
+
+    run = Path(run)
+    if not cfg.data.store:
+        raise DataError("data.store is empty; pass --store DIR (or data.store=DIR) pointing at an episode store")
+    store = EpisodeStore(cfg.data.store)
+    seed_everything(cfg.seed)
+    stats = load_or_compute_stats(store)
+    train_eps, val_eps = split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed)
+    sources = default_sources(cfg, run, store) if sources is None else dict(sources)
+    model = build_model(cfg, store, submodules_fn)
+    out = stage_dir(cfg, run)
+    full = to_dict(cfg)
+    full["_stage3"] = {"store_fingerprint": store.fingerprint(), "train_episodes": train_eps, "val_episodes": val_eps,
+                       "initialised_from": None, "feature_cache": use_feature_cache(cfg)}
+    s2 = run / "stage2"
+    if cfg.memory.init_from_stage2 and s2.exists():  # a resumed checkpoint overwrites these weights
+        init_from_stage2(model, s2)
+        full["_stage3"]["initialised_from"] = str(s2)
+    elif cfg.memory.freeze_encoder:
+        raise DataError(f"memory.freeze_encoder=true needs a trained encoder from {s2}; run Stage II first "
+                        "(or set memory.freeze_encoder=false, or memory.init_from_stage2=true)")
+    if use_feature_cache(cfg):  # encode every frame once with the frozen encoder; train without images
+        if resume:
+            from himem.train.checkpoint import latest_checkpoint, load_checkpoint
+
+            last = latest_checkpoint(out)
+            if last is not None:  # the frozen encoder weights of the run being resumed
+                st, _, _ = load_checkpoint(last)
+                model.load_state_dict({k: v for k, v in st.items() if k.startswith("encoder.")}, strict=False)
+        feats = FeatureSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, stats, train_eps,
+                              tokens=bool(getattr(cfg.policy, "planner_obs_tokens", False)), progress=progress)
+        sources.update(feats.sources())
+    ds = build_dataset(cfg, store, stats, train_eps, sources, load_images=not use_feature_cache(cfg))
+    full["_stage3"]["window_length"] = ds.L
+    trainer = Trainer(model, ds, cfg.train3, out, full, norm_stats=stats, seed=cfg.seed, progress=progress,
+                      desc="stage3" if cfg.memory.enabled else "stage3_no_memory")
+    return trainer.fit(resume=resume, stop_at=stop_at)

@@ -1,0 +1,149 @@
+"""Stage III entry point: trains for 2 steps, resumes, writes a loadable policy, inits from Stage II by name."""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "models"))
+from himem_standins import standin_submodules
+
+from himem import constants as C
+from himem.config import get_preset
+from himem.data.synthetic import make_synthetic_store
+from himem.errors import DataError
+from himem.stages import stage3
+
+
+class FakeSource:
+    """Deterministic per-episode rows, like LatentSource / SkillLabelSource (T-1 rows)."""
+
+    def __init__(self, dim: int | None, T: int, boundary: bool = False):
+        self.dim, self.T, self.boundary = dim, T, boundary
+
+    def read(self, ep, start, stop):
+        rng = np.random.default_rng(ep)
+        if self.boundary:
+            rows = (np.arange(self.T - 1) % 5 == 0).astype(np.float32)
+        else:
+            rows = rng.normal(size=(self.T - 1, self.dim)).astype(np.float32)
+        return rows[max(0, start) : max(0, stop)]
+
+
+def setup(tmp_path, enabled=True, window=8):
+    T = 20
+    store = make_synthetic_store(tmp_path / "store", episodes=3, T=T, size=32)
+    cfg = get_preset("tiny")
+    cfg.data = dataclasses.replace(cfg.data, store=str(store.root), window=window)
+    cfg.memory = dataclasses.replace(cfg.memory, enabled=enabled, teacher_warmup_steps=1)
+    cfg.train3 = dataclasses.replace(cfg.train3, steps=2, save_every=1, batch_size=2)
+    sources = {C.LATENT_L: FakeSource(cfg.tokenizer.latent_dim, T), C.LATENT_H: FakeSource(cfg.skills.skill_dim, T),
+               C.BOUNDARY: FakeSource(None, T, boundary=True)}
+    return cfg, sources
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_train_resume_and_load_policy(tmp_path, enabled):
+    from himem.policies.himem_policy import HiMemPolicy
+    from himem.train.checkpoint import latest_checkpoint
+
+    cfg, sources = setup(tmp_path, enabled)
+    run = tmp_path / "run"
+    ck = stage3.train(cfg, run, progress=False, stop_at=1, sources=sources, submodules_fn=standin_submodules)
+    out = run / ("stage3" if enabled else "stage3_no_memory")
+    assert ck.parent.parent == out and ck.name == "step_000001"
+    ck2 = stage3.train(cfg, run, resume=True, progress=False, sources=sources, submodules_fn=standin_submodules)
+    assert ck2.name == "step_000002" and latest_checkpoint(out) == ck2
+    pol = HiMemPolicy.from_pretrained(out, submodules_fn=standin_submodules)
+    assert (pol.model.memory is not None) == enabled
+    rng = np.random.default_rng(0)
+    obs = {"images": {c: rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for c in cfg.data.cameras},
+           "proprio": np.zeros(4, np.float32), "instruction": "reach"}
+    a = pol.select_action(obs)
+    assert a.shape == (2,) and np.all(np.isfinite(a))
+
+
+def test_whole_episode_windows(tmp_path):
+    cfg, sources = setup(tmp_path, window=0)
+    from himem.data.store import EpisodeStore
+
+    store = EpisodeStore(cfg.data.store)
+    ds = stage3.build_dataset(cfg, store, None, store.episode_indices(), sources)
+    assert len(ds) == 3 and ds.L == 20 + cfg.data.chunk - 1
+    item = ds[0]
+    assert item[C.OBS_IMAGES].shape[0] == ds.L and item[f"{C.LATENT_L}_mask"].sum() == 19
+
+
+def test_init_from_stage2_by_submodule_name(tmp_path):
+    from himem.data.store import EpisodeStore
+    from himem.train.checkpoint import save_safetensors
+
+    cfg, sources = setup(tmp_path)
+    store = EpisodeStore(cfg.data.store)
+    torch.manual_seed(1)
+    donor = stage3.build_model(cfg, store, standin_submodules)
+    s2 = {k: v for k, v in donor.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
+    s2["skill_head.weight"] = torch.zeros(3)  # Stage II extras are ignored
+    d = tmp_path / "run" / "stage2"
+    save_safetensors(d / "model.safetensors", s2)
+    (d / "config.json").write_text("{}")
+    torch.manual_seed(2)
+    model = stage3.build_model(cfg, store, standin_submodules)
+    keys = stage3.init_from_stage2(model, d)
+    assert "encoder.img.weight" in keys
+    for k in ("encoder.img.weight", "planner.net.0.weight", "executor.net.2.bias"):
+        assert torch.equal(model.state_dict()[k], donor.state_dict()[k])
+    assert not torch.equal(model.state_dict()["action_decoder.head.weight"], donor.state_dict()["action_decoder.head.weight"])
+    # train() picks RUN/stage2 up by itself
+    ck = stage3.train(cfg, tmp_path / "run", progress=False, stop_at=1, sources=sources, submodules_fn=standin_submodules)
+    assert ck.exists()
+    # a mismatching Stage II checkpoint is a clear error
+    save_safetensors(d / "model.safetensors", {"encoder.other": torch.zeros(1)})
+    with pytest.raises(DataError, match="does not match"):
+        stage3.init_from_stage2(model, d)
+
+
+def test_frozen_encoder_feature_cache_matches_the_live_encoder(tmp_path):
+    from torch.utils.data import default_collate
+
+    from himem.data.normalize import load_or_compute_stats
+    from himem.data.store import EpisodeStore
+    from himem.models.himem_wam import OBS_FEATURES
+    from himem.train.checkpoint import load_checkpoint, save_safetensors
+
+    cfg, sources = setup(tmp_path)
+    cfg.memory = dataclasses.replace(cfg.memory, freeze_encoder=True, cache_features=True)
+    assert stage3.use_feature_cache(cfg)
+    store = EpisodeStore(cfg.data.store)
+    stats = load_or_compute_stats(store)
+    torch.manual_seed(0)
+    model = stage3.build_model(cfg, store, standin_submodules).eval()
+    feats = stage3.FeatureSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, stats, store.episode_indices())
+    ds_img = stage3.build_dataset(cfg, store, stats, store.episode_indices(), sources)
+    ds_feat = stage3.build_dataset(cfg, store, stats, store.episode_indices(), {**sources, **feats.sources()}, load_images=False)
+    idx = [0, 5, 25]
+    b_img = default_collate([ds_img[i] for i in idx])
+    b_feat = default_collate([ds_feat[i] for i in idx])
+    assert C.OBS_IMAGES not in b_feat and OBS_FEATURES in b_feat
+    with torch.no_grad():
+        for teacher in (True, False):
+            p1, _, _ = model.run_parallel(b_img, teacher=teacher)
+            p2, _, _ = model.run_parallel(b_feat, teacher=teacher)
+            torch.testing.assert_close(p1.act.actions, p2.act.actions, atol=1e-5, rtol=1e-5)
+    # stage3.train with a frozen encoder: needs RUN/stage2, trains on the cache, leaves the encoder untouched
+    run = tmp_path / "run"
+    with pytest.raises(DataError, match="freeze_encoder"):
+        stage3.train(cfg, run, progress=False, sources=sources, submodules_fn=standin_submodules)
+    s2 = {k: v for k, v in model.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
+    save_safetensors(run / "stage2" / "model.safetensors", s2)
+    (run / "stage2" / "config.json").write_text("{}")
+    ck = stage3.train(cfg, run, progress=False, sources=sources, submodules_fn=standin_submodules)
+    state, config, _ = load_checkpoint(ck)
+    assert config["_stage3"]["feature_cache"] is True
+    for k, v in s2.items():
+        if k.startswith("encoder."):
+            assert torch.equal(state[k], v), k
+    assert not torch.equal(state["action_decoder.head.weight"], model.state_dict()["action_decoder.head.weight"])
