@@ -1,4 +1,9 @@
-"""``himem eval --policy expert|CKPT_DIR --task T --episodes N``: success with a 95% Wilson interval."""
+"""``himem eval --policy expert|CKPT_DIR --task T --episodes N``: success with a 95% Wilson interval.
+
+Parallel spawn workers (``--workers``), per-step policy latency, mp4 videos of the first episodes with
+memory writes and skill boundaries drawn on the frames (``--videos K --video-dir DIR``), per-step
+memory traces (``--trace``), zero-shot perturbations (``--perturb camera:2``; see docs/eval.md).
+"""
 
 from __future__ import annotations
 
@@ -9,63 +14,74 @@ HELP = "roll a policy out closed loop on the built-in suite (seeds disjoint from
 
 
 def add_arguments(p) -> None:
+    from himem.eval.runner import default_workers
+
     p.add_argument("--policy", required=True, help="'expert' or a checkpoint / run directory (HiMemPolicy)")
     p.add_argument("--task", required=True, help="suite task, e.g. press_button (see docs/suite.md)")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed-start", type=int, default=None, help="first seed (default 1_000_000, disjoint from collection)")
+    p.add_argument("--workers", type=int, default=default_workers(), help="spawn worker processes (default min(2, cpus); 1 = in this process)")
     p.add_argument("--image-size", type=int, default=None, help="rendered frame size (default: the checkpoint's, or 64)")
     p.add_argument("--cameras", default=None, help="comma list (default: all cameras of the task)")
     p.add_argument("--delay", type=int, default=None, help="hold steps after the cue is hidden (default: the task's)")
     p.add_argument("--delay-mode", default="wait", choices=["wait", "distractor"],
                    help="fill the delay by holding still (wait) or by pressing the side button (distractor)")
     p.add_argument("--instruction-split", default="train", choices=["train", "heldout", "all"])
+    p.add_argument("--perturb", default=None, metavar="DIM:LEVEL",
+                   help="zero-shot perturbation, e.g. camera:2 or noise:1,light:3 (dimensions: camera, robot_init, "
+                        "language, light, background, noise, layout; levels 1-3)")
+    p.add_argument("--videos", type=int, default=0, help="write mp4s of the first K episodes (needs rendering)")
+    p.add_argument("--video-dir", default=None, help="where the mp4s go (default: next to --out, or ./eval_videos)")
+    p.add_argument("--trace", action="store_true", help="record per-step memory traces of every episode in the JSON")
     p.add_argument("--no-render", action="store_true", help="skip rendering (only for state-based policies like the expert)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", default=None, help="write the result JSON here")
 
 
-def evaluate(policy_spec: str, task: str, episodes: int, seed_start: int | None = None, progress: bool = True, **env_kwargs) -> dict:
-    from himem.envs import make_env
-    from himem.eval.rollout import EVAL_SEED_START, rollout, summarize
-    from himem.policies.registry import load_policy
+def evaluate(policy_spec: str, task: str, episodes: int, seed_start: int | None = None, progress: bool = True,
+             workers: int = 1, **kwargs) -> dict:
+    """Kept for older callers: ``himem.eval.evaluate`` with one in-process worker by default."""
+    from himem.eval.runner import evaluate as _evaluate
 
-    if policy_spec == "expert":
-        if env_kwargs.get("image_size") is None:
-            env_kwargs["image_size"] = 64
-        env = make_env(task, **env_kwargs)
-        policy = load_policy(policy_spec, env)
-    else:  # a checkpoint: render at the policy's own image size unless told otherwise
-        policy = load_policy(policy_spec, None)
-        if env_kwargs.get("image_size") is None:
-            env_kwargs["image_size"] = int(getattr(policy, "image_size", 64))
-        env = make_env(task, **env_kwargs)
-    start = EVAL_SEED_START if seed_start is None else int(seed_start)
-    seeds = list(range(start, start + int(episodes)))
-    results = rollout(policy, env, seeds, progress=progress, desc=f"eval {task}")
-    env.close()
-    return {"policy": policy_spec, "task": task, "seeds": seeds, "env": env.config(), **summarize(results),
-            "per_episode": [r.to_dict() for r in results]}
+    return _evaluate(policy_spec, task, episodes, workers=workers, seed_start=seed_start, progress=progress, **kwargs)
+
+
+COLUMNS = [("task", "task"), ("policy", "policy"), ("perturb_spec", "perturb"), ("episodes", "episodes"),
+           ("success_rate", "success"), ("ci95", "95% Wilson CI"), ("mean_length", "mean length"),
+           ("lat_mean", "latency mean ms"), ("lat_p50", "p50 ms"), ("lat_p95", "p95 ms")]
+
+
+def table_row(res: dict, perturb_spec: str = "") -> dict:
+    lat = res.get("latency_ms", {})
+    return {**res, "perturb_spec": perturb_spec or "-", "lat_mean": lat.get("mean", 0.0), "lat_p50": lat.get("p50", 0.0),
+            "lat_p95": lat.get("p95", 0.0)}
 
 
 def main(args) -> int:
     from himem.data.store import atomic_write_text
     from himem.errors import ConfigError
     from himem.eval.rollout import format_table
+    from himem.eval.runner import evaluate as _evaluate
 
     if args.episodes < 1:
         raise ConfigError(f"--episodes: expected >= 1, got {args.episodes}")
+    if args.videos and args.no_render:
+        raise ConfigError("--videos: needs rendered frames; drop --no-render")
     cams = args.cameras.split(",") if args.cameras else None
-    res = evaluate(args.policy, args.task, args.episodes, args.seed_start, image_size=args.image_size, cameras=cams,
-                   delay=args.delay, delay_mode=args.delay_mode, instruction_split=args.instruction_split,
-                   render=not args.no_render)
-    cols = [("task", "task"), ("policy", "policy"), ("episodes", "episodes"), ("success_rate", "success"),
-            ("ci95", "95% Wilson CI"), ("mean_length", "mean length")]
-    print(format_table([res], cols))
+    video_dir = args.video_dir or (str(Path(args.out).with_suffix("")) + "_videos" if args.out else "eval_videos")
+    res = _evaluate(args.policy, args.task, args.episodes, workers=args.workers, seed_start=args.seed_start,
+                    videos=args.videos, video_dir=video_dir if args.videos else None, trace=args.trace,
+                    perturb=args.perturb, progress=not args.no_progress, image_size=args.image_size, cameras=cams,
+                    delay=args.delay, delay_mode=args.delay_mode, instruction_split=args.instruction_split,
+                    render=not args.no_render)
+    print(format_table([table_row(res, args.perturb or "")], COLUMNS))
     if res["failures"]:
         print("failures:", json.dumps(res["failures"]))
-    text = json.dumps(res, indent=2)
+    for v in res["videos"]:
+        print(f"video: {v}")
     if args.out:
-        atomic_write_text(Path(args.out), text)
+        atomic_write_text(Path(args.out), json.dumps(res, indent=2))
         print(f"wrote {args.out}")
     else:
-        print(json.dumps({k: v for k, v in res.items() if k not in ("per_episode", "seeds")}))
+        print(json.dumps({k: v for k, v in res.items() if k not in ("per_episode", "seeds", "policy_config")}))
     return 0

@@ -1,5 +1,15 @@
-"""Closed-loop evaluation: roll any Policy out on the built-in suite, Wilson intervals, tables and JSON."""
+"""Closed-loop evaluation: roll any Policy out on the built-in suite (parallel workers, latency, videos,
+memory traces), Wilson intervals, tables and JSON; the zero-shot robustness grid (docs/eval.md)."""
 
 from himem.eval.rollout import EVAL_SEED_START, EpisodeResult, rollout, summarize, wilson_interval
+from himem.eval.runner import evaluate
 
-__all__ = ["EVAL_SEED_START", "EpisodeResult", "rollout", "summarize", "wilson_interval"]
+
+def robustness(*args, **kwargs):
+    """See ``himem.eval.robustness_grid.robustness``."""
+    from himem.eval.robustness_grid import robustness as _r
+
+    return _r(*args, **kwargs)
+
+
+__all__ = ["EVAL_SEED_START", "EpisodeResult", "evaluate", "robustness", "rollout", "summarize", "wilson_interval"]

@@ -1,7 +1,15 @@
-"""``load_policy(spec, env)``: "expert" -> the scripted expert of env's task; a directory -> HiMemPolicy."""
+"""``load_policy(spec, env)``: turn a policy spec into a Policy.
+
+- ``"expert"``: the scripted expert of env's task (it reads the simulator);
+- a directory: ``HiMemPolicy.from_pretrained(dir)`` (a checkpoint or a run directory);
+- ``"package.module:name"``: ``name(env)`` from an importable module (a class or factory taking the
+  env), for policies that live outside himem; eval workers import it by name, so it must be importable
+  in a fresh process.
+"""
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 
 from himem.errors import ConfigError
@@ -9,7 +17,7 @@ from himem.policies.base import Policy
 
 
 def load_policy(spec: str, env=None) -> Policy:
-    """``env`` is needed for the expert (it reads the simulator); a checkpoint ignores it."""
+    """``env`` is needed for the expert and for ``module:name`` specs; a checkpoint ignores it."""
     if spec == "expert":
         if env is None:
             raise ConfigError("--policy expert: the scripted expert needs the environment it acts in; pass env")
@@ -17,8 +25,20 @@ def load_policy(spec: str, env=None) -> Policy:
 
         return make_expert(env)
     path = Path(spec)
-    if not path.is_dir():
-        raise ConfigError(f"--policy {spec!r}: expected 'expert' or a checkpoint / run directory that exists")
-    from himem.policies.himem_policy import HiMemPolicy  # lazy: torch models load only here
+    if path.is_dir():
+        from himem.policies.himem_policy import HiMemPolicy  # lazy: torch models load only here
 
-    return HiMemPolicy.from_pretrained(path)
+        return HiMemPolicy.from_pretrained(path)
+    if ":" in spec and not path.exists():
+        mod, _, name = spec.partition(":")
+        try:
+            factory = getattr(importlib.import_module(mod), name)
+        except (ImportError, AttributeError) as e:
+            raise ConfigError(f"--policy {spec!r}: cannot import {name!r} from module {mod!r} ({e})") from None
+        return factory(env)
+    raise ConfigError(f"--policy {spec!r}: expected 'expert', a checkpoint / run directory that exists, or 'module:factory'")
+
+
+def needs_env(spec: str) -> bool:
+    """True when the policy is built from the env (expert, module:factory), so the env is made first."""
+    return spec == "expert" or (":" in spec and not Path(spec).exists())

@@ -32,6 +32,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from himem.envs import perturb as PT
 from himem.envs.memsuite import scene as S
 from himem.errors import ConfigError
 
@@ -92,10 +93,13 @@ class World:
         self.failure = False
         self.failure_reason = ""
         self.s = SimpleNamespace()  # task-specific episode state
+        self.shift = np.zeros(3)  # robustness: displacement of every task object placed while set (env.reset sets it)
+        self.fixed = ("lamp", "feedback", "side")  # never displaced: the status lamps and the distractor-delay button
 
     # ---- helpers used by tasks and experts -----------------------------------------------------
     def place(self, name: str, pos) -> None:
         o = self.objs[name]
+        pos = np.asarray(pos, float) + (0.0 if name in self.fixed else self.shift)
         o.pos, o.hidden = quantize(pos), False
 
     def hide(self, name: str) -> None:
@@ -222,18 +226,19 @@ class MemSuiteEnv(gym.Env):
         self.image_size, self.obs_steps, self.do_render = int(image_size), int(obs_steps), bool(render)
         self.instruction_split, self.max_step = instruction_split, float(max_step)
         self.max_steps = int(max_steps or self.task.max_steps(self.delay, delay_mode))
-        self.perturb = dict(perturb or {})
-        known = {"camera_offset", "light_scale", "table_rgba", "init_offset", "proprio_noise"}
-        bad = set(self.perturb) - known
-        if bad:
-            raise ConfigError(f"env.perturb: unknown keys {sorted(bad)}; known: {sorted(known)}")
+        self.perturb = PT.check(perturb or {})
+        if "instruction_split" in self.perturb:  # the language perturbation: held-out paraphrases
+            self.instruction_split = self.perturb["instruction_split"]
         self.arms = self.task.arms
         all_cams = ["front", "wrist"] if self.arms == 1 else ["front", "wrist_left", "wrist_right"]
         self.cameras = list(all_cams if cameras is None else cameras)
         for c in self.cameras:
             if c not in all_cams:
                 raise ConfigError(f"env.cameras: unknown camera {c!r} for task {task!r}; available: {all_cams}")
-        self.specs = self.task.objects()
+        self.specs = self.task.objects() + [
+            S.ObjSpec(f"distractor{i}", "distractor", PT.DISTRACTOR_COLORS[i]) for i in range(int(self.perturb.get("distractors", 0)))
+        ]
+        self.noise_cameras = set(self.perturb.get("noise_cameras", ["front"])) if PT.has_image_corruption(self.perturb) else set()
         self.model = mujoco.MjModel.from_xml_string(S.build_xml(self.specs, self.arms, self.perturb))
         self.model.vis.quality.shadowsize = 0
         self.model.vis.quality.offsamples = 0
@@ -285,17 +290,35 @@ class MemSuiteEnv(gym.Env):
         layout_rng = np.random.default_rng([self.seed_value, 0])  # positions, colours, stated orders
         cue_rng = np.random.default_rng([self.seed_value, 1])  # the cue only
         text_rng = np.random.default_rng([self.seed_value, 2])  # which paraphrase
-        self._noise_rng = np.random.default_rng([self.seed_value, 3])  # sensor noise (perturbations)
+        self._noise_rng = np.random.default_rng([self.seed_value, 3])  # proprio noise (perturbations)
+        pert_rng = np.random.default_rng([self.seed_value, 4])  # start pose, layout shift, distractors (perturbations)
+        self._image_rng = np.random.default_rng([self.seed_value, 5])  # image noise (perturbations)
+        self._blur_angle = float(self._image_rng.uniform(-45.0, 45.0))
+        lang_rng = np.random.default_rng([self.seed_value, 6])  # instruction noise (perturbations)
         cue = options.get("cue")
         self.cue = int(cue_rng.integers(self.task.n_cues)) if cue is None else int(cue)
         if not 0 <= self.cue < self.task.n_cues:
             raise ConfigError(f"reset options 'cue': expected 0..{self.task.n_cues - 1} for {self.task.name}, got {cue}")
         homes = [np.array(h, float) for h in self.task.homes()]
         off = np.asarray(self.perturb.get("init_offset", (0.0, 0.0, 0.0)), float)
-        self.world = w = World(self.specs, self.arms, [h + off for h in homes], self.delay, self.delay_mode)
+        jit = float(self.perturb.get("init_jitter", 0.0))
+        offs = [off + pert_rng.uniform(-jit, jit, 3) if jit > 0 else off for _ in homes]  # one draw per arm
+        self.world = w = World(self.specs, self.arms, [h + o for h, o in zip(homes, offs)], self.delay, self.delay_mode)
         w.start_hold(self.obs_steps)  # the observation phase: the robot must hold still
+        r, ang = float(self.perturb.get("layout_shift", 0.0)), float(pert_rng.uniform(0.0, 2 * np.pi))
+        w.shift = np.array([r * np.cos(ang), r * np.sin(ang), 0.0])  # displaced targets: the whole layout moves
         fields = self.task.setup(w, layout_rng, self.cue, self)
+        w.shift = np.zeros(3)
+        n_dis = int(self.perturb.get("distractors", 0))
+        if n_dis:  # clutter at free places on the table, in seeded colours
+            slots = pert_rng.choice(len(PT.DISTRACTOR_SLOTS), n_dis, replace=False)
+            cols = pert_rng.permutation(len(PT.DISTRACTOR_COLORS))
+            for i in range(n_dis):
+                xy = PT.DISTRACTOR_SLOTS[slots[i]] + pert_rng.uniform(-0.01, 0.01, 2)
+                w.place(f"distractor{i}", (xy[0], xy[1], 0.0))
+                w.rgba[f"distractor{i}"] = PT.DISTRACTOR_COLORS[cols[i]]
         self.instruction = self.task.instruction(fields, text_rng, self.instruction_split)
+        self.instruction = PT.noisy_instruction(self.instruction, int(self.perturb.get("instruction_noise", 0)), lang_rng)
         self.phase = -1
         self._sync()
         return self._obs(), self._info()
@@ -367,7 +390,8 @@ class MemSuiteEnv(gym.Env):
         return self._obs(), float(w.success), terminated, truncated, self._info()
 
     def render(self):
-        return self._render_cam("front")
+        """The clean front camera frame (without sensor-noise perturbations, and drawing no noise)."""
+        return self._render_cam("front", corrupt=False)
 
     def close(self):
         if self._renderer is not None:
@@ -407,11 +431,14 @@ class MemSuiteEnv(gym.Env):
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
 
-    def _render_cam(self, cam: str) -> np.ndarray:
+    def _render_cam(self, cam: str, corrupt: bool = True) -> np.ndarray:
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
         self._renderer.update_scene(self.data, camera=cam)
-        return self._renderer.render()
+        img = self._renderer.render()
+        if corrupt and cam in self.noise_cameras:  # sensor noise: blurs and pixel noise (stream [seed, 5])
+            img = PT.corrupt(img, self.perturb, self._image_rng, self._blur_angle)
+        return img
 
     def proprio(self) -> np.ndarray:
         w = self.world

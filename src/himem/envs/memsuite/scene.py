@@ -87,6 +87,11 @@ def _obj_xml(o: ObjSpec) -> str:
         body = f'<geom name="{n}" type="box" size="0.012 0.002 0.012" rgba="{c}" {g}/>'
     elif o.kind == "card":  # an upright white card facing the front camera
         body = f'<geom name="{n}" type="box" size="0.09 0.004 0.045" rgba=".95 .95 .92 1" {g}/>'
+    elif o.kind == "distractor":  # robustness clutter: never grasped, pressed or stood on (see envs/perturb.py)
+        shape = ("sphere", "cylinder", "capsule")[int(n[-1]) % 3]
+        size = {"sphere": "0.022", "cylinder": "0.02 0.025", "capsule": "0.014 0.018"}[shape]
+        z = {"sphere": 0.022, "cylinder": 0.025, "capsule": 0.032}[shape]
+        body = f'<geom name="{n}" type="{shape}" size="{size}" pos="0 0 {z}" rgba="{c}" {g}/>'
     elif o.kind == "pedestal":
         body = f'<geom name="{n}" type="box" size="0.03 0.03 0.02" pos="0 0 0.02" rgba=".35 .35 .4 1" {g}/>'
     else:  # pragma: no cover - programming error
@@ -112,16 +117,45 @@ def _arm_xml(a: int, wrist_cam: str, palm_rgba: str) -> str:
     )
 
 
+def _texture(name: str, kind: str, rgba, repeat: str) -> tuple[str, str]:
+    """A procedural 2d texture from ``rgba`` and a darker shade: (asset xml, material attribute)."""
+    c1 = np.asarray(rgba, float)[:3]
+    c2 = c1 * 0.55
+    body = {
+        "checker": 'builtin="checker"',
+        "grid": f'builtin="flat" mark="edge" markrgb="{_rgba(c2)}"',
+        "noise": f'builtin="flat" mark="random" random="0.35" markrgb="{_rgba(c2)}"',
+    }[kind]
+    px = 16 if kind == "noise" else 64  # coarse speckles stay visible at 64 px
+    if kind == "noise":
+        repeat = " ".join(str(max(1, int(r) // 3)) for r in repeat.split())
+    xml = (f'<texture name="{name}_tex" type="2d" {body} rgb1="{_rgba(c1)}" rgb2="{_rgba(c2)}" width="{px}" height="{px}"/>'
+           f'<material name="{name}_mat" texture="{name}_tex" texrepeat="{repeat}"/>')
+    return xml, f'material="{name}_mat"'
+
+
 def build_xml(objects: list[ObjSpec], arms: int, perturb: dict | None = None) -> str:
-    """The whole scene as an MJCF string; ``perturb`` may move the front camera or scale the light."""
+    """The whole scene as an MJCF string; ``perturb`` (see ``himem.envs.perturb.KEYS``) changes the front
+    camera, the lights, the table and floor appearance."""
     p = perturb or {}
     cam_pos = np.array([0.0, -0.52, 0.46]) + np.asarray(p.get("camera_offset", (0.0, 0.0, 0.0)), float)
-    cam_target = np.array([0.0, 0.05, -0.02])
+    cam_target = np.array([0.0, 0.05, -0.02]) + np.asarray(p.get("camera_target_offset", (0.0, 0.0, 0.0)), float)
+    fovy = float(p.get("camera_fovy", 52.0))
     light = float(p.get("light_scale", 1.0))
+    ldir = np.asarray(p.get("light_dir", (-0.1, 0.2, -1.0)), float)
+    lrgb = np.asarray(p.get("light_rgb", (1.0, 1.0, 1.0)), float) * 0.5 * light
     table = p.get("table_rgba", (0.62, 0.5, 0.38, 1))
+    floor = p.get("floor_rgba", (0.22, 0.23, 0.26, 1))
+    assets, table_look, floor_look = [], f'rgba="{_rgba(table)}"', f'rgba="{_rgba(floor)}"'
+    if p.get("table_texture"):
+        xml, table_look = _texture("table", p["table_texture"], table, "10 7")
+        assets.append(xml)
+    if p.get("floor_texture"):
+        xml, floor_look = _texture("floor", p["floor_texture"], floor, "24 24")
+        assets.append(xml)
+    asset = f"<asset>{''.join(assets)}</asset>" if assets else ""
     wrist = ["wrist"] if arms == 1 else ["wrist_left", "wrist_right"]
     palm = [".75 .75 .8 1"] if arms == 1 else [".55 .75 .95 1", ".95 .7 .55 1"]
-    d = 0.5 * light
     return f"""<mujoco model="memsuite">
   <compiler angle="radian"/>
   <option timestep="0.01"/>
@@ -132,11 +166,12 @@ def build_xml(objects: list[ObjSpec], arms: int, perturb: dict | None = None) ->
     <quality shadowsize="0" offsamples="0"/>
     <headlight ambient="{0.35 * light:.3f} {0.35 * light:.3f} {0.35 * light:.3f}" diffuse="{0.4 * light:.3f} {0.4 * light:.3f} {0.4 * light:.3f}" specular="0 0 0"/>
   </visual>
+  {asset}
   <worldbody>
-    <light name="top" pos="0.2 -0.3 1.5" dir="-0.1 0.2 -1" directional="true" diffuse="{d:.3f} {d:.3f} {d:.3f}" specular="0 0 0" castshadow="false"/>
-    <geom name="floor" type="plane" size="8 8 0.1" pos="0 0 -0.45" rgba=".22 .23 .26 1" contype="0" conaffinity="0"/>
-    <geom name="table" type="box" pos="0 0.03 -0.02" size="0.42 0.3 0.02" rgba="{_rgba(table)}" contype="0" conaffinity="0"/>
-    <camera name="front" pos="{cam_pos[0]:.4f} {cam_pos[1]:.4f} {cam_pos[2]:.4f}" xyaxes="{_lookat_xyaxes(cam_pos, cam_target)}" fovy="52"/>
+    <light name="top" pos="0.2 -0.3 1.5" dir="{ldir[0]:.3f} {ldir[1]:.3f} {ldir[2]:.3f}" directional="true" diffuse="{lrgb[0]:.3f} {lrgb[1]:.3f} {lrgb[2]:.3f}" specular="0 0 0" castshadow="false"/>
+    <geom name="floor" type="plane" size="8 8 0.1" pos="0 0 -0.45" {floor_look} contype="0" conaffinity="0"/>
+    <geom name="table" type="box" pos="0 0.03 -0.02" size="0.42 0.3 0.02" {table_look} contype="0" conaffinity="0"/>
+    <camera name="front" pos="{cam_pos[0]:.4f} {cam_pos[1]:.4f} {cam_pos[2]:.4f}" xyaxes="{_lookat_xyaxes(cam_pos, cam_target)}" fovy="{fovy:g}"/>
     {"".join(_arm_xml(a, wrist[a], palm[a]) for a in range(arms))}
     {"".join(_obj_xml(o) for o in objects)}
   </worldbody>
