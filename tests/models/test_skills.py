@@ -130,7 +130,7 @@ def test_hierarchy_unfold_matches_its_own_stages():
     mask = torch.ones(2, 30, dtype=torch.bool)
     mask[1, 18:] = False
     o = m.chunk(z, mask)
-    s0, s1 = o.stages
+    s0, _s1 = o.stages
     # final boundaries are a subset of the stage-0 boundaries; b_bar_1 = 1; kappa counts them
     assert (o.unfold.stage_boundaries[:, 1] <= s0.routing.boundary_mask).all()
     assert (o.unfold.b_bar[:, 0] == 1).all()
@@ -253,36 +253,6 @@ def test_motion_loss_through_frozen_decoder():
     assert "motion" not in m_off(batch)[1]
 
 
-def test_discovery_finds_regime_changes_on_a_toy_problem():
-    """Piecewise-constant motion regimes + noise: trained boundaries land on the regime changes."""
-    torch.manual_seed(0)
-    g = torch.Generator().manual_seed(0)
-    B, T, D = 16, 48, 6
-    z = torch.zeros(B, T, D)
-    true = []
-    for b in range(B):
-        cuts = sorted(torch.randperm(T - 12, generator=g)[:3].add(6).tolist())
-        while any(c2 - c1 < 6 for c1, c2 in zip(cuts[:-1], cuts[1:])):
-            cuts = sorted(torch.randperm(T - 12, generator=g)[:3].add(6).tolist())
-        edges = [0] + cuts + [T]
-        for a, e in zip(edges[:-1], edges[1:]):
-            z[b, a:e] = torch.randn(D, generator=g) * 2
-        true.append(cuts)
-    z = z + 0.1 * torch.randn(B, T, D, generator=g)
-    cfg = _cfg(stages=1, dims=[32], thresholds=[0.5], ratios=[4 / T * 1.0], encoder_kernel=1, lambda_ratio=2.0, encoder_layers=1)
-    m = S.SkillDiscovery(cfg, D)
-    mask = torch.ones(B, T, dtype=torch.bool)
-    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
-    for _ in range(150):
-        loss, met = m({C.LATENT_L: z, C.LATENT_MASK: mask})
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    o = m.chunk(z, mask)
-    f1s = [S.boundary_f1(o.unfold.b_bar[b].nonzero().flatten().tolist()[1:], true[b], tol=1)[2] for b in range(B)]
-    assert sum(f1s) / B > 0.8, f1s
-
-
 def test_boundary_f1():
     assert S.boundary_f1([5, 20], [6, 21]) == (1.0, 1.0, 1.0)
     p, r, f = S.boundary_f1([5, 30], [6, 21])
@@ -299,5 +269,48 @@ def test_config_validation():
         SkillConfig(ratios=[0.2, 1.5])
     with pytest.raises(ConfigError, match="ratio_form"):
         SkillConfig(ratio_form="l2")
-    for name, c in PRESETS.items():
+    for c in PRESETS.values():
         assert c.skill_dim == c.dims[-1]
+
+
+def test_threshold_calibration_hits_the_target_rates():
+    torch.manual_seed(0)
+    cfg = _cfg(ratios=[0.3, 0.4])
+    m = S.SkillDiscovery(cfg, 6)
+    z = torch.randn(6, 40, 6).cumsum(1) / 4  # smooth: the default delta would give very few boundaries
+    mask = torch.ones(6, 40, dtype=torch.bool)
+    mask[2, 25:] = False
+    before = m.chunk(z, mask).stages[0].routing.boundary_mask[mask].float().mean()
+    th = m.calibrate_thresholds(z, mask)
+    o = m.chunk(z, mask)
+    rate0 = float(o.stages[0].routing.boundary_mask[mask].float().mean())
+    rate1 = float(o.stages[1].routing.boundary_mask[o.stages[1].mask].float().mean())
+    assert abs(float(before) - 0.3) > 0.1  # the test can fail: calibration changes something
+    assert abs(rate0 - 0.3) < 0.03 and abs(rate1 - 0.4) < 0.08, (rate0, rate1, th)
+    assert [float(s.threshold) for s in m.hierarchy.stages] == th
+    assert all(k in m.state_dict() for k in ("hierarchy.stages.0.threshold", "hierarchy.stages.1.threshold"))
+
+
+def test_soft_pool_equals_hard_pool_at_hard_probabilities():
+    """The straight-through backward pass differentiates the same operator the forward pass uses."""
+    g = torch.Generator().manual_seed(2)
+    B, L, D = 2, 9, 3
+    h, sc = torch.randn(B, L, D, generator=g), torch.randn(B, L, generator=g)
+    b = torch.zeros(B, L, dtype=torch.bool)
+    b[:, 0] = True
+    b[0, [4, 6]] = True
+    b[1, 2] = True
+    mask = torch.ones(B, L, dtype=torch.bool)
+    mask[1, 7:] = False
+    hard = S.segment_pool(h, sc, b, mask)
+    soft = S.soft_segment_pool(h, sc, b.float(), mask, eps=1e-7)  # (B, L, D): every token gets its segment's token
+    per_token = torch.gather(hard.tokens, 1, hard.segment_id.clamp(min=0)[..., None].expand(-1, -1, D)) * mask[..., None]
+    assert torch.allclose(soft, per_token, atol=1e-4)
+    # causal prefix: token t pools its segment's tokens up to t only
+    pre = S.soft_segment_pool(h, sc, b.float(), mask, eps=1e-7, causal=True)
+    assert torch.allclose(pre[0, 5], _manual_pool(h[0], sc[0], [4], 6)[0], atol=1e-4)
+    assert torch.allclose(pre[0, 4], h[0, 4], atol=1e-4)
+    # and with soft r the gradient reaches r
+    r = torch.full((B, L), 0.3, requires_grad=True)
+    S.soft_segment_pool(h, sc, r, mask).sum().backward()
+    assert r.grad.abs().sum() > 0

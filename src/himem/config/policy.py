@@ -1,13 +1,71 @@
-"""Policy section: encoder, planner, executor, memory, action decoder. Shared by Stage II and III work."""
+"""Policy section: observation encoder E_theta, planner pi_plan, executor pi_exec, Stage-II loss weights."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Literal
+
+from himem.config.base import check
 
 
 @dataclass
 class PolicyConfig:
-    hidden_dim: int = 128  # D: width of x_t
+    hidden_dim: int = 128  # D: width of x_t = E_theta(o_t, p_t, l) (and of c^m_t)
+    image_widths: list[int] = field(default_factory=lambda: [32, 64, 64, 64])  # ConvEncoder stride-2 stage widths (per view, shared weights)
+    text_kind: Literal["hash", "minilm"] = "hash"  # instruction encoder: hashed n-gram bag, or frozen MiniLM + projection (extra `text`)
+    planner: Literal["small", "qwen"] = "small"  # planner backbone: small transformer (CPU) or Qwen3-VL (extra `qwen`)
+    planner_layers: int = 2  # small planner: transformer layers over the per-step tokens
+    planner_heads: int = 4  # small planner: attention heads (must divide hidden_dim)
+    planner_obs_tokens: bool = False  # small planner also attends to the encoder's per-view / proprio / instruction tokens (obs["observation.tokens"])
+    executor_hidden: int = 256  # executor MLP width
+    executor_layers: int = 2  # executor hidden layers
+    executor_input: Literal["predicted", "target"] = "predicted"  # Stage II: executor reads the planner's zhat^h (paper) or the target zbar^h (teacher forcing)
+    lambda_h: float = 1.0  # Stage II weight of L_plan = MSE(zhat^h, zbar^h) (Eq. app_plan_loss)
+    lambda_l: float = 1.0  # Stage II weight of L_exec = masked MSE of the K-step latent chunk (Eq. app_exec_loss)
+    lambda_b: float = 0.5  # Stage II weight of L_bd = BCE(bhat, bbar) (Eq. app_bd_loss)
+    boundary_pos_weight: float = 4.0  # BCE weight of positive (boundary) steps: boundaries are rare (about 1 in 10-20 steps)
+    window: int = 0  # Stage II window length in steps (targets for the first window-K+1 steps); 0 = data.chunk + 7
+    qwen_path: str = ""  # Qwen planner: local directory of Qwen3-VL-4B-Instruct (config, weights, tokenizer); never downloaded
+    qwen_dtype: Literal["bfloat16", "float32"] = "bfloat16"  # Qwen planner: weight dtype of the backbone
+    qwen_image_size: int = 224  # Qwen planner: each view is resized to this side (a multiple of patch_size * spatial_merge_size)
+    qwen_lora_rank: int = 16  # Qwen planner: LoRA rank on the language model's attention/MLP projections (peft); 0 = train the whole backbone
+    qwen_lora_alpha: int = 32  # Qwen planner: LoRA alpha
+    qwen_gradient_checkpointing: bool = True  # Qwen planner: recompute activations in backward (memory for speed)
+    qwen_max_text_tokens: int = 48  # Qwen planner: instruction tokens kept (right-truncated)
+
+    def __post_init__(self):
+        w = "policy"
+        check(self.hidden_dim >= 4, f"{w}.hidden_dim", f"expected >= 4, got {self.hidden_dim}")
+        check(len(self.image_widths) >= 1 and all(c >= 1 for c in self.image_widths), f"{w}.image_widths",
+              f"expected a non-empty list of positive widths, got {list(self.image_widths)}")
+        check(self.text_kind in ("hash", "minilm"), f"{w}.text_kind", f"expected 'hash' or 'minilm', got {self.text_kind!r}")
+        check(self.planner in ("small", "qwen"), f"{w}.planner", f"expected 'small' or 'qwen', got {self.planner!r}")
+        check(self.planner_layers >= 1, f"{w}.planner_layers", f"expected >= 1, got {self.planner_layers}")
+        check(self.planner_heads >= 1 and self.hidden_dim % self.planner_heads == 0, f"{w}.planner_heads",
+              f"must divide hidden_dim={self.hidden_dim}, got {self.planner_heads}")
+        check(self.executor_hidden >= 1 and self.executor_layers >= 1, f"{w}.executor_hidden",
+              f"expected executor_hidden >= 1 and executor_layers >= 1, got {self.executor_hidden}, {self.executor_layers}")
+        check(self.executor_input in ("predicted", "target"), f"{w}.executor_input", f"expected 'predicted' or 'target', got {self.executor_input!r}")
+        for name in ("lambda_h", "lambda_l", "lambda_b"):
+            check(getattr(self, name) >= 0, f"{w}.{name}", f"expected >= 0, got {getattr(self, name)}")
+        check(self.boundary_pos_weight > 0, f"{w}.boundary_pos_weight", f"expected > 0, got {self.boundary_pos_weight}")
+        check(self.window >= 0, f"{w}.window", f"expected >= 0 (0 = data.chunk + 7), got {self.window}")
+        check(self.qwen_dtype in ("bfloat16", "float32"), f"{w}.qwen_dtype", f"expected bfloat16|float32, got {self.qwen_dtype!r}")
+        check(self.qwen_image_size >= 32 and self.qwen_image_size % 32 == 0, f"{w}.qwen_image_size",
+              f"expected a multiple of 32 (patch 16 x merge 2), got {self.qwen_image_size}")
+        check(self.qwen_lora_rank >= 0, f"{w}.qwen_lora_rank", f"expected >= 0 (0 = no LoRA), got {self.qwen_lora_rank}")
+        check(self.qwen_lora_alpha >= 1, f"{w}.qwen_lora_alpha", f"expected >= 1, got {self.qwen_lora_alpha}")
+        check(self.qwen_max_text_tokens >= 4, f"{w}.qwen_max_text_tokens", f"expected >= 4, got {self.qwen_max_text_tokens}")
+        if self.planner == "qwen":
+            check(bool(self.qwen_path), f"{w}.qwen_path",
+                  "the qwen planner needs a local model directory: pass policy.qwen_path=/path/to/Qwen3-VL-4B-Instruct")
 
 
-PRESETS = {"tiny": PolicyConfig(hidden_dim=32), "cpu": PolicyConfig(), "paper": PolicyConfig(hidden_dim=512)}
+PRESETS = {
+    "tiny": PolicyConfig(hidden_dim=32, image_widths=[8, 16], planner_layers=1, planner_heads=2, executor_hidden=32, executor_layers=1),
+    "cpu": PolicyConfig(hidden_dim=128, image_widths=[32, 64, 64, 64], planner_layers=2, planner_heads=4, executor_hidden=256),
+    # paper: qwen_path must be set on the command line (policy.qwen_path=DIR); __post_init__ runs on the preset, so the
+    # preset keeps a placeholder that names what belongs there.
+    "paper": PolicyConfig(hidden_dim=512, image_widths=[64, 128, 256, 256], planner="qwen", qwen_path="models/Qwen3-VL-4B-Instruct",
+                          executor_hidden=1024, executor_layers=3, window=24),
+}

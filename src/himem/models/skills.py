@@ -31,11 +31,18 @@ the mean soft probability (``ratio_form="ste"``: (F - rho)^2, F = hard + g - sg(
 surrogate of the step), or use
 H-Net's load-balancing form on the hard fraction and the soft mean (``ratio_form="hnet"``).
 
-Information flow note: attention pooling sees the whole segment, so zbar^h_t summarizes the motion
-of the skill that step t belongs to, future steps of that segment included. That is what Stage II
-wants from an offline target (a skill latent that, with z^l_t, predicts z^l_{t+1}); the ratio loss
-bounds how many segments the chunker may spend, so boundaries go where the motion regime changes.
-Only the planner, trained afterwards on o_t, p_t, l, is causal.
+What P_omega reads (decision): the full-segment token contains z^l_{t+1} itself whenever t+1 lies in
+t's segment, so P_omega(z^l_t, zbar^h_t) could copy its target and the chunker would be rewarded
+for segments that straddle motion changes. L_next and L_motion therefore read the final-stage token
+of t's segment pooled over that segment's tokens *up to t* (``HierarchyOutput.z_h_prefix``; it
+equals zbar^h_t at the segment's last step). Splitting at a change of motion regime then pays off
+(the prefix summary is about the new regime), and the ratio loss bounds how many splits it gets.
+With H > 1 the lower stages still hand complete segments upwards (a short look-ahead inside a
+stage-0 segment remains). The labels written for Stage II/III (zbar^h, bbar) are the paper's
+full-segment ones; only the planner, trained afterwards on o_t, p_t, l, has to be causal.
+
+Thresholds: with ``skills.calibrate_thresholds`` each delta_s starts at the (1 - rho_s) quantile of
+r^(s) on the training latents (``SkillDiscovery.calibrate_thresholds``; saved as a buffer).
 """
 
 from __future__ import annotations
@@ -218,7 +225,7 @@ def unfold_boundaries(boundaries: list[Tensor], z_h: Tensor, mask0: Tensor) -> U
     """Unfold from per-stage hard boundaries (list of (B, L_s) bool, stage-s token indices) - for tests and tools."""
     starts, masks = [], []
     for b in boundaries:
-        B, L = b.shape
+        _B, L = b.shape
         S = max(int(b.sum(1).max().item()), 1)
         key = torch.arange(L, device=b.device)[None, :] + (~b).long() * L
         starts.append(torch.argsort(key, dim=1)[:, :S])
@@ -306,7 +313,7 @@ class ChunkStage(nn.Module):
 
     def __init__(self, d_in: int, d: int, layers: int, kernel: int, threshold: float):
         super().__init__()
-        self.threshold = float(threshold)
+        self.register_buffer("threshold", torch.tensor(float(threshold)))  # delta_s (a buffer: calibration is saved)
         self.encoder = StageEncoder(d_in, d, layers, kernel)
         self.w_q = nn.Linear(d, d, bias=False)
         self.w_k = nn.Linear(d, d, bias=False)
@@ -319,7 +326,7 @@ class ChunkStage(nn.Module):
     def forward(self, z: Tensor, mask: Tensor) -> StageOutput:
         h = self.encoder(z, mask)  # (B, L, D)
         r = boundary_scores(self.w_q(h), self.w_k(h), mask)  # (B, L)
-        routing = route(r, mask, self.threshold)
+        routing = route(r, mask, float(self.threshold))
         scores = self.w_pool(h).squeeze(-1)  # (B, L) w_s^T h_i
         chunk = segment_pool(h, scores, routing.boundary_mask, mask)
         soft = soft_segment_pool(h, scores, r, mask)  # (B, L, D)
@@ -398,6 +405,32 @@ class SkillDiscovery(nn.Module):
     def standardize(self, z: Tensor) -> Tensor:
         return (z - self.z_mean) / self.z_std
 
+    @torch.no_grad()
+    def calibrate_thresholds(self, z: Tensor, mask: Tensor) -> list[float]:
+        """Set each delta_s to the (1 - rho_s) quantile of r^(s) on these latents, stage by stage.
+
+        The initial boundary rate then equals rho_s instead of whatever the random encoder gives, so
+        the ratio loss starts at its target and training refines *where* the boundaries go.
+        """
+        x, m = self.standardize(z) * mask[..., None], mask
+        out = []
+        for s, st in enumerate(self.hierarchy.stages):
+            h = st.encoder(x, m)
+            r = boundary_scores(st.w_q(h), st.w_k(h), m)
+            inner = m.clone()
+            inner[:, 0] = False  # the first token is a boundary anyway
+            vals = r[inner]
+            if vals.numel() > 0:
+                # rho_s counts the forced first tokens too: aim the quantile at the remaining share
+                n_first = int(m[:, 0].sum())
+                want = max(self.cfg.ratios[s] * int(m.sum()) - n_first, 0.0) / vals.numel()
+                q = float(torch.quantile(vals.float(), min(max(1.0 - want, 0.0), 1.0)))
+                st.threshold.fill_(min(max(q, 1e-3), 1.0 - 1e-3))
+            out.append(float(st.threshold))
+            o = st(x, m)
+            x, m = o.chunk.tokens, o.chunk.mask
+        return out
+
     def chunk(self, z: Tensor, mask: Tensor) -> HierarchyOutput:
         """Raw z^l (B, L, D_l) + prefix mask -> hierarchy output (boundaries, Z^h, unfolded labels)."""
         return self.hierarchy(self.standardize(z) * mask[..., None], mask)
@@ -410,7 +443,8 @@ class SkillDiscovery(nn.Module):
                             "tokenizer.latent_dim must match the extracted latents (re-run himem extract-latents)")
         zn = self.standardize(z) * mask[..., None]
         out = self.hierarchy(zn, mask)
-        zbar = out.z_h_prefix  # (B, L, D_h) causal prefix of t's skill token (see the module notes); STE gradient reaches the routers
+        # (B, L, D_h) what P_omega reads (module notes); hard value, the STE gradient reaches the routers
+        zbar = out.z_h_prefix if self.cfg.predictor_input == "prefix" else out.z_h_bar_ste
 
         # L_next: predict z^l_{t+1} from (z^l_t, zbar^h_t) for t = 1 .. T-2
         pred = self.predictor(torch.cat([zn[:, :-1], zbar[:, :-1]], dim=-1))  # (B, L-1, D_l) standardized
@@ -425,7 +459,7 @@ class SkillDiscovery(nn.Module):
         stage_mod = self.hierarchy.stages
         for s, o in enumerate(out.stages):
             lr_s, frac = ratio_loss(o.routing.boundary_prob, o.routing.boundary_mask, o.mask, self.cfg.ratios[s], self.cfg.ratio_form,
-                                    self.cfg.thresholds[s], self.cfg.ratio_temperature)
+                                    float(stage_mod[s].threshold), self.cfg.ratio_temperature)
             l_ratio = l_ratio + lr_s
             target = torch.gather(o.chunk.tokens, 1, o.chunk.segment_id.clamp(min=0)[..., None].expand(-1, -1, o.h.shape[-1]))
             diff = ((stage_mod[s].r_proj(o.h) - target) ** 2).mean(-1)  # (B, L_s), per-dimension mean of ||R_s h - z_j||^2

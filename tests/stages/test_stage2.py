@@ -1,0 +1,132 @@
+"""Stage II end to end on a tiny synthetic store with stand-in latents: discovery, unfolding, pretraining, resume."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from himem import constants as C
+from himem.config import apply_overrides, get_preset
+from himem.data.synthetic import make_synthetic_store
+from himem.errors import StaleCacheError
+from himem.train.checkpoint import latest_checkpoint, load_checkpoint, save_safetensors
+
+torch.set_num_threads(1)
+
+
+def _fake_latents(run, store, d_l: int, seed: int = 0):
+    """RUN/latents as Stage I writes them: z (T-1, D_l) per episode + manifest (two regimes per episode)."""
+    rng = np.random.default_rng(seed)
+    root = run / "latents"
+    root.mkdir(parents=True)
+    eps = store.episode_indices()
+    for i in eps:
+        T = store.info(i).length
+        a, b = rng.normal(size=d_l), rng.normal(size=d_l)
+        z = np.stack([a if t < T // 2 else b for t in range(T - 1)]) + 0.05 * rng.normal(size=(T - 1, d_l))
+        save_safetensors(root / f"{i:06d}.safetensors", {"z": torch.from_numpy(z.astype(np.float32))})
+    (root / "manifest.json").write_text(json.dumps({"format": "himem-latents", "version": 1, "store_fingerprint": store.fingerprint(),
+                                                    "latent_dim": d_l, "episodes": eps, "tokenizer_hash": "x",
+                                                    "lengths": {str(i): store.info(i).length - 1 for i in eps}}))
+
+
+@pytest.fixture()
+def setup(tmp_path):
+    store = make_synthetic_store(tmp_path / "store", episodes=4, T=14, size=32)
+    cfg = get_preset("tiny")
+    cfg = apply_overrides(cfg, [f"data.store={store.root}", "skills.motion_loss=false", "train2.threads=1"])
+    run = tmp_path / "run"
+    _fake_latents(run, store, cfg.tokenizer.latent_dim)
+    return cfg, run, store
+
+
+def test_stage2_trains_then_resumes(setup):
+    from himem.stages import stage2
+
+    cfg, run, store = setup
+    # discovery stops after 2 steps (as if interrupted): nothing unfolded yet
+    ck = stage2.train(cfg, run, progress=False, discovery_stop_at=2)
+    assert ck.name == "step_000002" and not (run / "skills" / "manifest.json").exists()
+    # resume: discovery finishes, labels are unfolded, pretraining stops after 2 steps
+    ck = stage2.train(cfg, run, resume=True, progress=False, stop_at=2)
+    assert latest_checkpoint(run / "stage2" / "discovery").name == "step_000004"
+    assert ck.name == "step_000002" and ck.parent == run / "stage2" / "checkpoints"
+    labels = stage2.SkillLabelSource(run / "skills")
+    labels.check(store)
+    for i in store.episode_indices():
+        d = labels.episode(i)
+        T = store.info(i).length
+        assert d["b_bar"].shape == (T - 1,) and d["b_bar"][0] == 1
+        assert d["z_h_bar"].shape == (T - 1, cfg.skills.skill_dim)
+        assert (d["kappa"] == np.cumsum(d["b_bar"])).all()
+        assert d["stage_boundaries"].shape == (cfg.skills.stages, T - 1)
+    mtime = (run / "skills" / "manifest.json").stat().st_mtime_ns
+    # resume again: discovery is done and labels are fresh (not rewritten); pretraining goes 2 -> 4
+    ck = stage2.train(cfg, run, resume=True, progress=False)
+    assert ck.name == "step_000004"
+    assert (run / "skills" / "manifest.json").stat().st_mtime_ns == mtime
+    state, _conf, stats = load_checkpoint(run / "stage2")
+    prefixes = {k.split(".")[0] for k in state}
+    assert prefixes == {"encoder", "planner", "executor"}  # what Stage III loads by submodule name
+    assert stats is not None
+
+
+def test_stale_labels_are_refused(setup):
+    from himem.stages import stage2
+
+    cfg, run, store = setup
+    stage2.train(cfg, run, progress=False, stop_at=1)
+    labels = stage2.SkillLabelSource(run / "skills")
+    labels.check(store)
+    m = json.loads((run / "latents" / "manifest.json").read_text())
+    m["tokenizer_hash"] = "changed"
+    (run / "latents" / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(StaleCacheError, match="re-extracted"):
+        labels.check(store)
+    with pytest.raises(StaleCacheError, match="missing"):
+        stage2.SkillLabelSource(run / "nothing")
+
+
+def test_policy_window_masks(setup):
+    """Through the real sampler: the last frame has no transition, chunks past T-2 are masked."""
+    from himem.data.normalize import load_or_compute_stats
+    from himem.stages import stage2
+    from himem.stages.stage1 import LatentSource
+
+    cfg, run, store = setup
+    stage2.train(cfg, run, progress=False, stop_at=1)
+    ds = stage2.policy_dataset(cfg, store, load_or_compute_stats(store), store.episode_indices(), LatentSource(run / "latents"),
+                               stage2.SkillLabelSource(run / "skills"))
+    T = store.info(0).length
+    item = ds[ds.index.index((0, T - 2))]  # window starting at the last transition
+    assert item[f"{C.LATENT_L}_mask"].tolist() == [True] + [False] * (ds.L - 1)
+    assert item[f"{C.BOUNDARY}_mask"][0] and not item[f"{C.BOUNDARY}_mask"][1:].any()
+
+
+def test_stage2_on_real_stage1_outputs_with_motion_loss(tmp_path):
+    """Stage I (tiny) -> extracted Z^l -> Stage II with the motion loss through the frozen D_flow."""
+    from himem.flow.cache import compute_cache
+    from himem.stages import stage1, stage2
+
+    store = make_synthetic_store(tmp_path / "store", episodes=4, T=14, size=32)
+    cfg = apply_overrides(get_preset("tiny"), [f"data.store={store.root}", "skills.motion_loss=true", "train1.threads=1"])
+    run = tmp_path / "run"
+    compute_cache(store, run / "flow", cfg.flow, progress=False)
+    stage1.train(cfg, run, progress=False)
+    stage1.extract_latents(cfg, run, progress=False)
+    model, ds = stage2.build_discovery(cfg, run, store, stage1.LatentSource(run / "latents"), store.episode_indices())
+    from torch.utils.data import default_collate
+
+    batch = default_collate([ds[0], ds[1]])
+    M, V = cfg.skills.motion_steps, len(cfg.data.cameras)
+    assert batch["motion.images"].shape == (2, M, V, 3, cfg.data.image_size, cfg.data.image_size)
+    loss, met = model(batch)
+    assert met["motion"] > 0
+    loss.backward()
+    assert model.predictor[-1].weight.grad.abs().sum() > 0
+    assert not any("flow_decoder" in k for k in model.state_dict())
+    ck = stage2.train(cfg, run, progress=False)
+    assert ck.parent == run / "stage2" / "checkpoints"
