@@ -42,7 +42,6 @@ class QuickstartOptions:
     eval_episodes: int = 30  # closed-loop evaluation episodes per task and variant
     videos: int = 2  # mp4 rollouts per task and variant
     workers: int = 2  # worker processes for collection and evaluation
-    image_size: int = 64  # rendered frame size
     overrides: list[str] = field(default_factory=list)  # extra config overrides (key=value)
     progress: bool = True
 
@@ -72,7 +71,8 @@ class Pipeline:
         self.done.mkdir(parents=True, exist_ok=True)
         self.timings: dict[str, float] = {}
         cfg = get_preset(opts.preset)
-        self.cfg: HiMemConfig = apply_overrides(cfg, [f"data.store={self.data}", f"data.image_size={opts.image_size}", *opts.overrides])
+        self.cfg: HiMemConfig = apply_overrides(cfg, [f"data.store={self.data}", *opts.overrides])
+        self.image_size = self.cfg.data.image_size  # frames are rendered at the size the models train on
 
     def step(self, name: str, fn: Callable[[], Any]) -> Any:
         marker = self.done / name
@@ -98,7 +98,7 @@ class Pipeline:
         for k, task in enumerate(self.o.tasks):
             sums[task] = self.step(f"collect_{task}", lambda task=task, k=k: collect(
                 task, self.o.episodes, self.data, workers=self.o.workers, seed_start=100_000 * k, append=True,
-                progress=self.o.progress, image_size=self.o.image_size, cameras=list(self.cfg.data.cameras)))
+                progress=self.o.progress, image_size=self.image_size, cameras=list(self.cfg.data.cameras)))
         return sums
 
     def flow(self) -> None:
@@ -137,7 +137,7 @@ class Pipeline:
                 def run(task=task, v=v, ck=ck, path=path):
                     r = evaluate(ck, task, self.o.eval_episodes, workers=self.o.workers, videos=self.o.videos,
                                  video_dir=self.out / "videos" / f"{task}__{v}", trace=True, progress=self.o.progress,
-                                 image_size=self.o.image_size)
+                                 image_size=self.image_size)
                     atomic_write_text(path, json.dumps(r, indent=2, default=str))
                     return str(path)
 
@@ -166,13 +166,12 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
                                "step_seconds": p.timings}
     media: dict[str, list[str]] = {"Rollout videos": [], "Memory-write timelines": [], "Skill segmentation": []}
     for task, per in evals.items():
-        t = {"memory": TASKS[task].memory, "episodes": opts.eval_episodes, "success": {}, "ci95": {}, "mean_length": {}, "latency_ms": {}}
+        t = {"memory": TASKS[task]["memory"], "episodes": opts.eval_episodes, "success": {}, "ci95": {}, "mean_length": {}, "latency_ms": {}}
         for v, r in per.items():
-            s = r["summary"]
-            t["success"][v] = s["success_rate"]
-            t["ci95"][v] = s.get("ci95")
-            t["mean_length"][v] = s.get("mean_length")
-            t["latency_ms"][v] = s.get("latency_ms", {}).get("mean") if isinstance(s.get("latency_ms"), dict) else s.get("latency_ms")
+            t["success"][v] = r["success_rate"]
+            t["ci95"][v] = r.get("ci95")
+            t["mean_length"][v] = r.get("mean_length")
+            t["latency_ms"][v] = (r.get("latency_ms") or {}).get("mean")
             media["Rollout videos"] += [str(x) for x in r.get("videos", [])]
         results["tasks"][task] = t
     media["Memory-write timelines"] = _memory_timelines(p, evals)
@@ -196,17 +195,16 @@ def _memory_timelines(p: Pipeline, evals: dict) -> list[str]:
     out = []
     for task, per in evals.items():
         r = per.get("himem", {})
-        eps = [e for e in r.get("episodes", []) if e.get("trace")]
+        eps = [e for e in r.get("per_episode", []) if e.get("trace")]
         if not eps:
             continue
         tr = eps[0]["trace"]
         fig, ax = plt.subplots(figsize=(7, 2.2))
         for key in ("write_gate", "read_gate", "boundary_prob"):
-            vals = [x.get(key) for x in tr] if isinstance(tr, list) else tr.get(key)
+            vals = tr.get(key)
             if vals is not None and any(v is not None for v in vals):
                 ax.plot([np.nan if v is None else v for v in vals], label=key)
-        writes = [i for i, x in enumerate(tr) if (x.get("memory_write") if isinstance(tr, list) else False)] if isinstance(tr, list) else \
-            [i for i, w in enumerate(tr.get("memory_write", [])) if w]
+        writes = [i for i, w in enumerate(tr.get("memory_write", [])) if w]
         for i in writes:
             ax.axvline(i, color="k", alpha=0.4, lw=1)
         ax.set_title(f"{task}: memory writes (vertical lines) and gates, seed {eps[0].get('seed')}", fontsize=9)
