@@ -113,6 +113,8 @@ class HiMemPolicy:
         self.queue: deque[np.ndarray] = deque()
         self._ensemble: list[tuple[int, np.ndarray]] = []  # (step the chunk was predicted at, (K, A) actions)
         self.t = 0
+        self._last_info: dict[str, Any] = {}
+        self._new_chunk = True
         self.bank_size_log: list[int] = []
         self.generator = torch.Generator(device=self.device).manual_seed(self._seed if seed is None else int(seed))
 
@@ -141,6 +143,14 @@ class HiMemPolicy:
         else:
             actions = a.actions
         self.bank_size_log.append(int(out.bank_size[0, 0]))
+        st = self.state
+        self._last_info = {
+            "boundary_prob": float(torch.sigmoid(out.b_logit[0, -1])),
+            "read_gate": float(st.alpha_r_log[-1].reshape(-1)[-1]) if getattr(st, "alpha_r_log", None) else None,
+            "write_gate": float(st.alpha_w_log[-1].reshape(-1)[-1]) if getattr(st, "alpha_w_log", None) else None,
+            "memory_write": bool(st.write_log[-1].reshape(-1)[-1]) if getattr(st, "write_log", None) else False,
+            "bank_size": int(st.count[0]) if hasattr(st, "count") else 0,
+        }
         chunk = actions[0, 0].float().cpu().numpy()  # (K, A) normalized
         return np.asarray(self.normalizer.unnormalize(C.ACTION, chunk), np.float32)
 
@@ -159,6 +169,7 @@ class HiMemPolicy:
             preds = np.stack([c[t - s] for s, c in self._ensemble])  # oldest first
             w = np.exp(-self.temporal_ensemble * np.arange(len(preds)))
             return (preds * (w / w.sum())[:, None]).sum(0).astype(np.float32)
+        self._new_chunk = not self.queue
         if not self.queue:
             chunk = self.predict_action_chunk(obs)
             self.queue.extend(chunk[: self.n_action_steps])
@@ -167,6 +178,12 @@ class HiMemPolicy:
         else:
             self.t += 1
         return self.queue.popleft()
+
+    def step_info(self) -> dict[str, Any]:
+        """What the last ``select_action`` did (for overlays and traces): gates, write, bank size, boundary."""
+        info = dict(getattr(self, "_last_info", {}))
+        info["new_chunk"] = bool(getattr(self, "_new_chunk", True))
+        return info
 
     # ---- inspection ------------------------------------------------------------------------------------------------
     @property
