@@ -34,6 +34,14 @@ def test_conv_encoder_gradients_reach_first_layer():
     assert first.grad is not None and first.grad.abs().sum() > 0
 
 
+def test_conv_encoder_feature_map_only():
+    enc = ConvEncoder(3, [4, 8], 0, image_size=16)
+    assert enc.feature_map(torch.rand(2, 3, 16, 16)).shape == (2, 8, 4, 4)
+    assert not any("proj" in n for n, _ in enc.named_parameters())
+    with pytest.raises(ConfigError, match="feature_map"):
+        enc(torch.rand(2, 3, 16, 16))
+
+
 def test_conv_encoder_rejects_bad_sizes():
     with pytest.raises(ConfigError, match="divisible"):
         ConvEncoder(3, [8, 8, 8], 16, image_size=20)

@@ -29,7 +29,8 @@ class TokenizerConfig:
     hidden_dim: int = 128  # width of per-view features (m^(v), s^(v)), the fused context and the heads
     vis_widths: list[int] = field(default_factory=lambda: [32, 64, 64])  # E_vis ConvEncoder stage widths (each halves the frame)
     flow_widths: list[int] = field(default_factory=lambda: [32, 64])  # E_flow ConvEncoder stage widths (on the cached flow grid)
-    dec_widths: list[int] = field(default_factory=lambda: [32, 64])  # D_flow's own o_t encoder stage widths
+    dec_widths: list[int] = field(default_factory=lambda: [32, 64])  # D_flow's own o_t encoder stage widths; the last one is also D_flow's conv width
+    dec_blocks: int = 3  # D_flow: residual 3x3 conv blocks at decode_size, each FiLM-conditioned on [z, e_v]
     decode_size: int = 16  # D_flow output grid (decode_size^2 per view); the target flow is area-averaged to it
     fusion: str = "attn"  # Fuse_mot / Fuse_sem across views: attn (1 self-attention layer + mean) | concat | mean
     use_next_frame: bool = True  # the posterior also sees E_vis(o_{t+1}) (c_t contains o_{t+1}); D_flow never does
@@ -48,6 +49,7 @@ class TokenizerConfig:
         for name in ("vis_widths", "flow_widths", "dec_widths"):
             w = getattr(self, name)
             check(len(w) >= 1 and all(int(x) >= 1 for x in w), f"tokenizer.{name}", f"expected a non-empty list of positive ints, got {w}")
+        check(self.dec_blocks >= 1, "tokenizer.dec_blocks", f"expected >= 1, got {self.dec_blocks}")
         check(self.decode_size >= 2, "tokenizer.decode_size", f"expected >= 2, got {self.decode_size}")
         check(self.fusion in FUSIONS, "tokenizer.fusion", f"expected one of {FUSIONS}, got {self.fusion!r}")
         check(self.fusion != "attn" or self.hidden_dim % 4 == 0, "tokenizer.hidden_dim", f"fusion=attn uses 4 heads: hidden_dim must be a multiple of 4, got {self.hidden_dim}")
@@ -62,9 +64,9 @@ class TokenizerConfig:
 
 PRESETS = {
     # tiny: 32 px frames, 16 px flow, 8 x 8 decode; trains in seconds
-    "tiny": TokenizerConfig(latent_dim=8, hidden_dim=32, vis_widths=[8, 16], flow_widths=[8, 16], dec_widths=[8, 16], decode_size=8),
+    "tiny": TokenizerConfig(latent_dim=8, hidden_dim=32, vis_widths=[8, 16], flow_widths=[8, 16], dec_widths=[8, 16], dec_blocks=2, decode_size=8),
     # cpu: 64 px frames, 32 px flow, 16 x 16 decode; a few minutes on 2 cores
-    "cpu": TokenizerConfig(latent_dim=16, hidden_dim=64, vis_widths=[16, 32, 32], flow_widths=[16, 32], dec_widths=[16, 32], decode_size=16),
+    "cpu": TokenizerConfig(latent_dim=16, hidden_dim=64, vis_widths=[16, 32, 32], flow_widths=[16, 32], dec_widths=[16, 32], dec_blocks=3, decode_size=16),
     # paper: 224 px frames, DPFlow stored at 64 px, larger encoders, 32-d latents
-    "paper": TokenizerConfig(latent_dim=32, hidden_dim=256, vis_widths=[32, 64, 128, 256], flow_widths=[32, 64, 128], dec_widths=[64, 128, 128], decode_size=32),
+    "paper": TokenizerConfig(latent_dim=32, hidden_dim=256, vis_widths=[32, 64, 128, 256], flow_widths=[32, 64, 128], dec_widths=[64, 128, 128], dec_blocks=4, decode_size=32),
 }

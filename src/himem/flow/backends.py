@@ -15,7 +15,7 @@ A backend maps frame pairs to raw pixel flow::
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 
@@ -41,7 +41,7 @@ def _check_pair(frames0: np.ndarray, frames1: np.ndarray) -> None:
 class DISBackend:
     """OpenCV DIS optical flow on grayscale uint8 frames."""
 
-    _PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
+    _PRESETS: ClassVar[dict[str, int]] = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
 
     def __init__(self, preset: str = "medium"):
         import cv2

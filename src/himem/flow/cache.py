@@ -22,8 +22,8 @@ import hashlib
 import json
 import os
 import uuid
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -73,7 +73,7 @@ def _episode_meta(path: Path) -> dict | None:
     try:
         with np.load(path) as z:
             return json.loads(str(z["meta"]))
-    except Exception:  # missing, truncated or foreign file: recompute it
+    except (OSError, ValueError, KeyError, EOFError):  # missing, truncated or foreign file: recompute it
         return None
 
 
@@ -86,8 +86,12 @@ def compute_episode(store: EpisodeStore, index: int, cfg: FlowConfig, backend) -
         h, w = frames.shape[1:3]
         raw = backend(frames[:-1], frames[1:])  # (T-1, h, w, 2) pixels
         norm = normalize_flow(raw, width=w, height=h)  # Eq. app_flow_norm
+        if cfg.size == 0 and h != w:
+            raise DataError(f"flow.size=0 keeps the compute resolution, but view {cam!r} is {h}x{w} (not square); set flow.size, e.g. flow.size=32")
         size = cfg.size or h
         views.append(np.stack([resize_flow(f, size) for f in norm]).transpose(0, 3, 1, 2))  # (T-1, 2, S, S)
+    if len({v.shape for v in views}) > 1:
+        raise DataError(f"flow.size=0 keeps each view's compute resolution, but the views differ ({[v.shape[-1] for v in views]}); set flow.size, e.g. flow.size=32")
     return np.stack(views, axis=1)  # (T-1, V, 2, S, S)
 
 
@@ -143,7 +147,7 @@ def compute_cache(
     if todo and cfg.backend == "dis" and cfg.workers > 1 and len(todo) > 1:
         import multiprocessing as mp
 
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
+        ctx = mp.get_context("spawn")  # not fork: forking after OpenCV/torch started their thread pools can deadlock
         with ctx.Pool(min(cfg.workers, len(todo)), initializer=_worker_init, initargs=(str(store.root), str(root), to_dict(cfg))) as pool:
             for _ in pool.imap_unordered(_worker_run, todo):
                 bar.update(1)

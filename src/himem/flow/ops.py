@@ -41,7 +41,7 @@ def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
     """(N, H, W, 3) uint8 -> (N, size, size, 3) uint8 (area interpolation when shrinking); size 0 = unchanged."""
     import cv2
 
-    n, h, w = frames.shape[:3]
+    h, w = frames.shape[1:3]
     if size == 0 or (h, w) == (size, size):
         return frames
     interp = cv2.INTER_AREA if size < min(h, w) else cv2.INTER_LINEAR

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import itertools
 import re
 import zlib
 
@@ -40,7 +41,7 @@ def _minilm_model():
 def ngrams(text: str) -> list[str]:
     """Lower-cased word unigrams plus bigrams ('pick up the cup' -> ['pick', 'up', ..., 'pick up', ...])."""
     words = re.findall(r"[a-z0-9]+", text.lower())
-    return words + [f"{a} {b}" for a, b in zip(words[:-1], words[1:])]
+    return words + [f"{a} {b}" for a, b in itertools.pairwise(words)]
 
 
 class TextEncoder(nn.Module):

@@ -11,9 +11,10 @@ Posterior (Eqs. app_view_encoding, app_view_fusion, low_latent_posterior)::
 
 Decoders (who sees what is the point; see PAPER-NOTES "Stage I"):
 - ``FlowDecoder`` D_flow(z, o_t): sees only the latent and the *current* frames (never o_{t+1} or the
-  flow). Its own small encoder turns each view of o_t into a (C, d, d) map; z and e_v modulate it
-  (FiLM: h * (1 + gamma) + beta), two 3x3 convs predict the (2, d, d) flow per view. The multiplicative
-  form matches the structure of flow: *where* things move comes from o_t, *how* from z.
+  flow). Its own small encoder turns each view of o_t into a (C, d, d) map; ``dec_blocks`` residual
+  3x3 conv blocks, each modulated by [z, e_v] (FiLM: norm(h) * (1 + gamma) + beta), and a 1x1 conv
+  predict the (2, d, d) flow per view. The multiplicative form matches the structure of flow: *where*
+  things move comes from o_t, *how* from z.
 - ``D_align``(z, o_t, p_t): an MLP on [z, s, P(p_t)] predicting the normalized action a_t; trained
   only on labelled transitions (Eq. app_action_mask).
 Extraction uses the posterior mean mu (``encode``).
@@ -61,18 +62,36 @@ class ViewFusion(nn.Module):
         return x.mean(1)
 
 
+class _FiLMBlock(nn.Module):
+    """Residual 3x3 conv block whose normalized input is scaled and shifted by the condition (FiLM)."""
+
+    def __init__(self, dim: int, cond_dim: int):
+        super().__init__()
+        self.norm = nn.GroupNorm(_groups(dim), dim, affine=False)
+        self.film = nn.Linear(cond_dim, 2 * dim)
+        self.conv = nn.Conv2d(dim, dim, 3, padding=1)
+
+    def forward(self, h: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        gamma, beta = self.film(cond)[..., None, None].chunk(2, dim=1)  # (N, D, 1, 1) each
+        return h + self.conv(F.silu(self.norm(h) * (1 + gamma) + beta))
+
+
+def _groups(ch: int) -> int:
+    return next(g for g in (8, 4, 2, 1) if ch % g == 0)
+
+
 class FlowDecoder(nn.Module):
     """D_flow(z (N, D_l), images_t (N, V, 3, H, H)) -> normalized flow (N, V, 2, d, d)."""
 
     def __init__(self, cfg: TokenizerConfig, views: int, image_size: int):
         super().__init__()
-        D, d = cfg.hidden_dim, cfg.decode_size
+        D, d = cfg.dec_widths[-1], cfg.decode_size  # decoder width = the last frame-encoder width (cheap at d x d)
         self.views, self.decode_size, self.flow_scale = views, d, cfg.flow_input_scale
-        self.frame_enc = ConvEncoder(3, cfg.dec_widths, D, image_size)  # only its feature map is used
+        self.frame_enc = ConvEncoder(3, cfg.dec_widths, 0, image_size)  # feature map only
         self.view_emb = nn.Parameter(torch.randn(views, D) * 0.02)
         self.inp = nn.Conv2d(self.frame_enc.map_channels, D, 1)
-        self.film = nn.Linear(cfg.latent_dim + D, 2 * D)
-        self.out = nn.Sequential(nn.SiLU(), nn.Conv2d(D, D, 3, padding=1), nn.SiLU(), nn.Conv2d(D, D, 3, padding=1), nn.SiLU(), nn.Conv2d(D, 2, 1))
+        self.blocks = nn.ModuleList([_FiLMBlock(D, cfg.latent_dim + D) for _ in range(cfg.dec_blocks)])
+        self.out = nn.Sequential(nn.SiLU(), nn.Conv2d(D, 2, 1))
 
     def forward(self, z: torch.Tensor, images_t: torch.Tensor) -> torch.Tensor:
         N, V = images_t.shape[:2]
@@ -83,8 +102,9 @@ class FlowDecoder(nn.Module):
             fmap = F.interpolate(fmap, size=(self.decode_size, self.decode_size), mode="bilinear", align_corners=False)
         h = self.inp(fmap)  # (N*V, D, d, d)
         cond = torch.cat([z[:, None].expand(N, V, z.shape[-1]), self.view_emb[None].expand(N, V, -1)], -1).flatten(0, 1)  # (N*V, D_l + D)
-        gamma, beta = self.film(cond)[..., None, None].chunk(2, dim=1)  # (N*V, D, 1, 1) each
-        flow = self.out(h * (1 + gamma) + beta)  # (N*V, 2, d, d) in units of flow * flow_scale
+        for block in self.blocks:  # z and e_v condition every block
+            h = block(h, cond)  # (N*V, D, d, d)
+        flow = self.out(h)  # (N*V, 2, d, d) in units of flow * flow_scale
         return flow.unflatten(0, (N, V)) / self.flow_scale  # (N, V, 2, d, d) normalized flow
 
 

@@ -5,10 +5,12 @@
 feature map is (N, widths[-1], H / 2^len(widths), W / 2^len(widths)). The map is flattened (not
 average-pooled) before the output projection: *where* something is in the frame matters for motion,
 and global pooling would throw that away. ``feature_map(x)`` returns the map itself for decoders that
-need spatial features (the Stage-I flow decoder).
+need spatial features (the Stage-I flow decoder builds it with ``out_dim=0``: no projection).
 """
 
 from __future__ import annotations
+
+import itertools
 
 import torch
 from torch import nn
@@ -46,8 +48,8 @@ class ConvEncoder(nn.Module):
             raise ConfigError(f"ConvEncoder.in_ch: expected >= 1, got {in_ch}")
         if not widths or any(w < 1 for w in widths):
             raise ConfigError(f"ConvEncoder.widths: expected a non-empty list of positive ints, got {widths}")
-        if out_dim < 1:
-            raise ConfigError(f"ConvEncoder.out_dim: expected >= 1, got {out_dim}")
+        if out_dim < 0:
+            raise ConfigError(f"ConvEncoder.out_dim: expected >= 1 (or 0 for a feature-map-only encoder), got {out_dim}")
         down = 2 ** len(widths)
         if image_size % down != 0:
             raise ConfigError(
@@ -58,8 +60,9 @@ class ConvEncoder(nn.Module):
         self.map_size = image_size // down  # side of the final feature map
         self.map_channels = widths[-1]
         chans = [in_ch] + widths
-        self.stages = nn.Sequential(*[_Stage(a, b) for a, b in zip(chans[:-1], chans[1:])])
-        self.proj = nn.Sequential(nn.Flatten(), nn.Linear(widths[-1] * self.map_size**2, out_dim), nn.LayerNorm(out_dim))
+        self.stages = nn.Sequential(*[_Stage(a, b) for a, b in itertools.pairwise(chans)])
+        # out_dim = 0: no projection (a decoder that only uses ``feature_map``)
+        self.proj = nn.Sequential(nn.Flatten(), nn.Linear(widths[-1] * self.map_size**2, out_dim), nn.LayerNorm(out_dim)) if out_dim else None
 
     def _check(self, x: torch.Tensor) -> None:
         if x.ndim != 4 or x.shape[1] != self.in_ch or x.shape[-2:] != (self.image_size, self.image_size):
@@ -74,4 +77,6 @@ class ConvEncoder(nn.Module):
         return self.stages(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.proj is None:
+            raise ConfigError("ConvEncoder was built with out_dim=0 (feature map only); call feature_map(x)")
         return self.proj(self.feature_map(x))  # (N, out_dim)

@@ -16,10 +16,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -27,9 +26,9 @@ import torch
 from himem import constants as C
 from himem.config import HiMemConfig, get_preset, to_dict
 from himem.data.store import EpisodeStore, atomic_write_text
-from himem.errors import DataError, StaleCacheError
+from himem.errors import ConfigError, DataError, StaleCacheError
 from himem.flow.cache import FlowSource, check_cache
-from himem.models.tokenizer import FLOW_DECODER_ARTIFACT, LatentActionTokenizer, flow_l1, load_tokenizer, pool_flow
+from himem.models.tokenizer import FLOW_DECODER_ARTIFACT, LatentActionTokenizer, load_tokenizer, pool_flow
 
 LATENTS_FORMAT = "himem-latents"
 LATENTS_VERSION = 1
@@ -40,7 +39,7 @@ def flow_refresh_command(cfg: HiMemConfig, run: str | os.PathLike) -> str:
     """The one command that (re)builds RUN/flow for this config (flow overrides that differ from the preset included)."""
     try:
         base = to_dict(get_preset(cfg.preset).flow)
-    except Exception:
+    except ConfigError:  # a config that did not start from a named preset
         base = {}
     mine = to_dict(cfg.flow)
     extra = "".join(f" flow.{k}={','.join(map(str, v)) if isinstance(v, list) else v}" for k, v in mine.items() if base.get(k) != v)
@@ -56,7 +55,7 @@ def check_flow(cfg: HiMemConfig, run: str | os.PathLike, store: EpisodeStore) ->
 def split_episodes(indices: Sequence[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
     """Seeded (train, val) split; val gets round(val_fraction * n) episodes, train keeps at least one."""
     idx = list(indices)
-    n_val = min(len(idx) - 1, int(round(val_fraction * len(idx)))) if len(idx) > 1 else 0
+    n_val = min(len(idx) - 1, round(val_fraction * len(idx))) if len(idx) > 1 else 0
     perm = np.random.default_rng(seed).permutation(len(idx))
     val = sorted(idx[j] for j in perm[:n_val])
     return [i for i in idx if i not in set(val)], val
@@ -79,8 +78,12 @@ def _require_store(cfg: HiMemConfig) -> EpisodeStore:
 def _dataset(store, cameras, image_size, stats, episodes, flow_src, in_memory=True):
     from himem.data.sampler import WindowDataset
 
-    return WindowDataset(store, cameras, length=2, image_size=image_size, stats=stats, episodes=episodes,
-                         sources={C.FLOW: flow_src}, in_memory=in_memory)
+    ds = WindowDataset(store, cameras, length=2, image_size=image_size, stats=stats, episodes=episodes,
+                       sources={C.FLOW: flow_src}, in_memory=in_memory)
+    # Stage I works on transitions: drop the window starting at the last step (it has no o_{t+1}).
+    # The model masks such items anyway; dropping them keeps every batch slot useful.
+    ds.index = [(i, s) for i, s in ds.index if s < ds.lengths[i] - 1]
+    return ds
 
 
 def _batches(ds, batch_size: int):
@@ -91,8 +94,8 @@ def _batches(ds, batch_size: int):
 
 # ---- training --------------------------------------------------------------------------------
 def build_model(cfg: HiMemConfig, store: EpisodeStore, flow_size: int) -> tuple[LatentActionTokenizer, dict]:
-    kw = dict(views=len(cfg.data.cameras), proprio_dim=store.proprio_dim, action_dim=store.action_dim,
-              image_size=cfg.data.image_size, flow_size=flow_size)
+    kw = {"views": len(cfg.data.cameras), "proprio_dim": store.proprio_dim, "action_dim": store.action_dim,
+          "image_size": cfg.data.image_size, "flow_size": flow_size}
     return LatentActionTokenizer(cfg.tokenizer, **kw), kw
 
 
@@ -162,7 +165,7 @@ def evaluate(model: LatentActionTokenizer, train_ds, val_ds, batch_size: int = 6
         raise DataError("evaluate: the validation set has no transitions; use more episodes or a larger data.val_fraction")
     mean_flow = tr["flow"].mean(0, keepdims=True)  # (1, V, 2, d, d)
     res = {
-        "val_transitions": int(len(te["mu"])),
+        "val_transitions": len(te["mu"]),
         "flow_l1": float(np.abs(te["flow_hat"] - te["flow"]).mean()),
         "flow_l1_zero": float(np.abs(te["flow"]).mean()),
         "flow_l1_mean": float(np.abs(te["flow"] - mean_flow).mean()),
@@ -214,10 +217,10 @@ def extract_latents(cfg: HiMemConfig, run: str | os.PathLike, batch_size: int = 
             try:
                 with safe_open(str(path), "pt") as f:
                     meta = f.metadata() or {}
-                if meta.get("tokenizer_hash") == tok_hash and meta.get("episode_hash") == store.info(i).content_hash:
-                    continue
-            except Exception:
-                pass
+            except (OSError, ValueError, RuntimeError):  # truncated or foreign file: extract again
+                meta = {}
+            if meta.get("tokenizer_hash") == tok_hash and meta.get("episode_hash") == store.info(i).content_hash:
+                continue
         ds = _dataset(store, tdata.cameras, tdata.image_size, stats, [i], flow_src, in_memory=True)
         zs = []
         for batch in _batches(ds, batch_size):
