@@ -1,10 +1,11 @@
 # The two commands a newcomer needs: `make quickstart` (the main job) and `make test`.
 PY ?= python3
-EXTRAS ?= sim,flow,serve,dev
+EXTRAS ?= sim,flow,serve
+TEST_EXTRAS ?= sim,flow,serve,qwen,text,dev
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: install quickstart test test-fast lint
+.PHONY: install install-test quickstart test test-fast lint
 
 install:
 	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS)]"
@@ -12,7 +13,10 @@ install:
 quickstart: install
 	himem quickstart --out runs/quickstart
 
-test: install
+install-test:
+	$(PY) -m pip install -q -c constraints.txt -e ".[$(TEST_EXTRAS)]"
+
+test: install-test
 	$(PY) -m pytest -q
 
 test-fast:
