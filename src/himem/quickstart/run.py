@@ -22,13 +22,8 @@ from himem.errors import ConfigError
 
 DEFAULT_TASKS = ("observe_and_pick_up", "put_back_block", "press_button", "pick_place")
 
-# variant name -> (config overrides, stage-3 run-dir name); all variants share data, Stage I and steps.
-VARIANTS: dict[str, list[str]] = {
-    "himem": [],
-    "no_memory": ["memory.enabled=false"],
-    "no_stage2": ["memory.ablation=no_stage2"],
-    "dense_history": ["memory.mode=dense"],
-}
+# Stage-III variants (see himem.quickstart.ablations); all share data, Stage I and step budgets.
+VARIANTS = ("himem", "no_memory", "no_stage2", "dense_history")
 DEFAULT_VARIANTS = ("himem", "no_memory")
 
 
@@ -63,6 +58,11 @@ def _say(msg: str) -> None:
 
 class Pipeline:
     def __init__(self, opts: QuickstartOptions):
+        import torch
+
+        # Small CPU models drift into denormal floats as their losses fall; x86 then runs 10-30x slower
+        # (measured: Stage I at 32 px went from 5 it/s to 0.3 it/s after ~130 steps). Flush them to zero.
+        torch.set_flush_denormal(True)
         self.o = opts
         self.out = Path(opts.out)
         self.data = self.out / "data"
@@ -86,9 +86,6 @@ class Pipeline:
         atomic_write_text(marker, json.dumps(res, default=str))
         _say(f"{name}: finished in {self.timings[name]:.0f} s")
         return res
-
-    def variant_cfg(self, variant: str) -> HiMemConfig:
-        return apply_overrides(self.cfg, VARIANTS[variant]) if VARIANTS[variant] else self.cfg
 
     # ---- steps -------------------------------------------------------------------------------
     def collect(self) -> dict:
@@ -118,11 +115,11 @@ class Pipeline:
         self.step("stage2", lambda: str(stage2.train(self.cfg, self.run, resume=True, progress=self.o.progress)))
 
     def stage3(self) -> dict[str, str]:
-        from himem.stages import stage3
+        from himem.quickstart.ablations import train_variant
 
         out = {}
         for v in self.o.variants:
-            out[v] = self.step(f"stage3_{v}", lambda v=v: str(stage3.train(self.variant_cfg(v), self.run, resume=True, progress=self.o.progress)))
+            out[v] = self.step(f"stage3_{v}", lambda v=v: str(train_variant(self.cfg, self.run, v, progress=self.o.progress)))
         return out
 
     def evaluate(self, ckpts: dict[str, str]) -> dict[str, dict[str, dict]]:

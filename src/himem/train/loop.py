@@ -133,6 +133,9 @@ class Trainer:
             torch.cuda.set_device(self.local_rank)
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
+        if self.device == "cpu":
+            # Small models drift into denormal floats as their losses fall; x86 CPUs then run 10-30x slower.
+            torch.set_flush_denormal(True)
         self.module = model.to(self.device)  # unwrapped module: weights are saved from here
         self.model = self._wrap(self.module)
         decay = [p for n, p in self.module.named_parameters() if p.requires_grad and p.ndim >= 2]
