@@ -1,0 +1,65 @@
+"""The quickstart main job end to end on the tiny preset: every stage, every variant, the report."""
+
+import json
+
+import pytest
+
+from himem import constants as C
+from himem.data.synthetic import make_synthetic_store
+from himem.quickstart.ablations import dense_labels, fixed_interval_labels, variant_config, variant_run
+from himem.quickstart.run import QuickstartOptions, run_quickstart
+from himem.quickstart.report import results_table
+from himem.config import get_preset
+from himem.errors import ConfigError
+
+
+def test_ablation_labels_and_configs(tmp_path):
+    store = make_synthetic_store(tmp_path / "s", episodes=1, T=10, size=16)
+    src = fixed_interval_labels(store, every=4, skill_dim=3)
+    assert src[C.BOUNDARY].read(0, 0, 20).tolist() == [1, 0, 0, 0, 1, 0, 0, 0, 1]  # T-1 = 9 transitions
+    assert src[C.LATENT_H].read(0, 2, 5).shape == (3, 3)
+    assert dense_labels(store)[C.BOUNDARY].read(0, 0, 20).sum() == 9
+    cfg = get_preset("tiny")
+    assert variant_config(cfg, "no_memory").memory.enabled is False
+    ns = variant_config(cfg, "no_stage2")
+    assert ns.memory.init_from_stage2 is False and ns.memory.alpha_h == 0.0
+    assert variant_config(cfg, "dense_history").memory.teacher_warmup_steps == cfg.train3.steps
+    assert variant_run(tmp_path / "run", "no_stage2").name == "run_no_stage2"
+
+
+def test_options_validate():
+    with pytest.raises(ConfigError, match="did you mean 'no_memory'"):
+        QuickstartOptions(out="x", variants=("himem", "no_memroy"))
+    with pytest.raises(ConfigError, match="must include himem and no_memory"):
+        QuickstartOptions(out="x", variants=("himem",))
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
+    opts = QuickstartOptions(out=tmp_path / "qs", preset="tiny", tasks=("observe_and_pick_up", "pick_place"),
+                             variants=("himem", "no_memory", "no_stage2", "dense_history"), episodes=3,
+                             eval_episodes=1, videos=1, workers=1, progress=False)
+    report = run_quickstart(opts)
+    res = json.loads((tmp_path / "qs" / "results.json").read_text())
+    assert set(res["tasks"]) == {"observe_and_pick_up", "pick_place"}
+    for t in res["tasks"].values():
+        assert set(t["success"]) == {"himem", "no_memory", "no_stage2", "dense_history"}
+        assert all(0.0 <= v <= 1.0 for v in t["success"].values()) and t["episodes"] == 1
+    assert res["tasks"]["observe_and_pick_up"]["memory"] == "M1" and res["tasks"]["pick_place"]["memory"] == "markov"
+    assert res["wall_seconds"] > 0 and res["config"]["preset"] == "tiny"
+    text = report.read_text()
+    assert "| observe_and_pick_up | M1 |" in text and (tmp_path / "qs" / "plots" / "success.png").exists()
+    assert list((tmp_path / "qs" / "videos").rglob("*.mp4"))
+    assert (tmp_path / "qs" / "run_no_stage2" / "stage3").exists() and (tmp_path / "qs" / "run" / "stage3_no_memory").exists()
+    # a second invocation resumes: every step is skipped, the results are the same
+    run_quickstart(opts)
+    again = json.loads((tmp_path / "qs" / "results.json").read_text())
+    assert again["tasks"] == res["tasks"]
+
+
+def test_results_table_means():
+    r = {"tasks": {"a": {"memory": "M1", "episodes": 2, "success": {"himem": 1.0, "no_memory": 0.5}},
+                   "b": {"memory": "M1", "episodes": 2, "success": {"himem": 0.5, "no_memory": 0.0}}}}
+    t = results_table(r)
+    assert "| *mean M1* | M1 | | **75%** | **25%** |" in t
