@@ -5,12 +5,12 @@ import json
 import pytest
 
 from himem import constants as C
-from himem.data.synthetic import make_synthetic_store
-from himem.quickstart.ablations import dense_labels, fixed_interval_labels, variant_config, variant_run
-from himem.quickstart.run import QuickstartOptions, run_quickstart
-from himem.quickstart.report import results_table
 from himem.config import get_preset
+from himem.data.synthetic import make_synthetic_store
 from himem.errors import ConfigError
+from himem.quickstart.ablations import dense_labels, fixed_interval_labels, variant_config, variant_run
+from himem.quickstart.report import results_table
+from himem.quickstart.run import QuickstartOptions, run_quickstart
 
 
 def test_ablation_labels_and_configs(tmp_path):

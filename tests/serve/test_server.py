@@ -10,9 +10,9 @@ import pytest
 pytest.importorskip("websockets")
 pytest.importorskip("msgpack")
 
-from himem.serve.client import PolicyClient, RemotePolicyError  # noqa: E402
-from himem.serve.msgpack_numpy import packb, unpackb  # noqa: E402
-from himem.serve.server import PolicyServer  # noqa: E402
+from himem.serve.client import PolicyClient, RemotePolicyError
+from himem.serve.msgpack_numpy import packb, unpackb
+from himem.serve.server import PolicyServer
 
 
 class CountingPolicy:

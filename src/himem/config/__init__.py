@@ -28,8 +28,20 @@ from himem.config.train import TrainConfig
 from himem.errors import ConfigError
 
 __all__ = [
-    "HiMemConfig", "DataConfig", "FlowConfig", "TokenizerConfig", "SkillConfig", "PolicyConfig", "MemoryConfig", "TrainConfig",
-    "PRESET_NAMES", "get_preset", "apply_overrides", "to_dict", "from_dict", "check",
+    "PRESET_NAMES",
+    "DataConfig",
+    "FlowConfig",
+    "HiMemConfig",
+    "MemoryConfig",
+    "PolicyConfig",
+    "SkillConfig",
+    "TokenizerConfig",
+    "TrainConfig",
+    "apply_overrides",
+    "check",
+    "from_dict",
+    "get_preset",
+    "to_dict",
 ]
 
 

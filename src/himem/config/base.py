@@ -11,7 +11,8 @@ import difflib
 import json
 import types
 import typing
-from typing import Any, Sequence, TypeVar
+from collections.abc import Sequence
+from typing import Any, TypeVar
 
 from himem.errors import ConfigError
 

@@ -9,7 +9,8 @@ the episode (Z^l has T-1); each source gets its own ``<key>_mask``.
 
 from __future__ import annotations
 
-from typing import Any, Protocol, Sequence
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 import numpy as np
 import torch

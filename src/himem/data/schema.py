@@ -41,7 +41,7 @@ class Episode:
     def length(self) -> int:
         return int(self.proprio.shape[0]) if self.proprio is not None and self.proprio.ndim >= 1 else 0
 
-    def validated(self, name: str = "episode", action_dim: int | None = None) -> "Episode":
+    def validated(self, name: str = "episode", action_dim: int | None = None) -> Episode:
         """Check every field; return a normalized copy (float32 arrays, filled action and mask).
 
         Raises DataError naming the episode, the field, what was expected and how to fix it.

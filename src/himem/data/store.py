@@ -21,9 +21,10 @@ import json
 import os
 import shutil
 import uuid
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -97,7 +98,7 @@ class EpisodeStore:
         chunk_steps: int = 16,
         exist_ok: bool = False,
         info: dict[str, Any] | None = None,
-    ) -> "EpisodeStore":
+    ) -> EpisodeStore:
         """Create an empty store. ``cameras`` maps camera name -> (H, W)."""
         root = Path(root)
         meta_path = root / "store.json"

@@ -7,8 +7,8 @@ actions and action alignment are all learnable, in seconds, on a CPU.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from himem.config import HiMemConfig, apply_overrides, get_preset, to_dict
 from himem.data.store import atomic_write_text

@@ -11,11 +11,13 @@ Protocol (every frame msgpack-numpy):
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import time
 import traceback
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Callable
+from typing import Any
 
 from himem.serve.msgpack_numpy import packb, unpackb
 
@@ -57,7 +59,7 @@ class PolicyServer:
                              "server_timing": {"infer_ms": (t1 - t0) * 1e3, "queue_ms": (t0 - t_recv) * 1e3}}
                 elif kind == "reset":
                     t0 = time.perf_counter()
-                    await loop.run_in_executor(self.pool, lambda: policy.reset(seed=msg.get("seed")))
+                    await loop.run_in_executor(self.pool, functools.partial(policy.reset, seed=msg.get("seed")))
                     reply = {"type": "reset_ok", "server_timing": {"reset_ms": (time.perf_counter() - t0) * 1e3}}
                 else:
                     raise ValueError(f"unknown message type {kind!r}; expected 'infer' or 'reset'")
