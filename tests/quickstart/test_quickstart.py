@@ -63,3 +63,11 @@ def test_results_table_means():
                    "b": {"memory": "M1", "episodes": 2, "success": {"himem": 0.5, "no_memory": 0.0}}}}
     t = results_table(r)
     assert "| *mean M1* | M1 | | **75%** | **25%** |" in t
+
+
+def test_user_overrides_beat_the_quickstart_budget(tmp_path):
+    from himem.quickstart.run import PRESET_OVERRIDES, Pipeline
+
+    assert "train3.steps=800" in PRESET_OVERRIDES["cpu"]
+    p = Pipeline(QuickstartOptions(out=tmp_path / "q", preset="cpu", overrides=["train3.steps=5"]))
+    assert p.cfg.train3.steps == 5 and p.cfg.data.image_size == 32 and p.cfg.data.store == str(tmp_path / "q" / "data")

@@ -16,8 +16,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="cpu", help="config preset (default: cpu)")
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma list of suite tasks")
     p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"comma list from {', '.join(VARIANTS)}")
-    p.add_argument("--episodes", type=int, default=None, help="demonstrations per task (default 60; --full 200)")
-    p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task and variant (default 30; --full 100)")
+    p.add_argument("--episodes", type=int, default=None, help="demonstrations per task (default: QuickstartOptions; --full 200)")
+    p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task and variant (default: QuickstartOptions; --full 100)")
     p.add_argument("--videos", type=int, default=2, help="mp4 rollouts per task and variant")
     p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
     p.add_argument("--full", action="store_true", help="every task and every ablation, 100 evaluation episodes (hours on a CPU)")
@@ -35,10 +35,14 @@ def main(args: argparse.Namespace) -> int:
     else:
         tasks = tuple(t for t in args.tasks.split(",") if t)
         variants = tuple(v for v in args.variants.split(",") if v)
+    counts = {}
+    if args.episodes or args.full:
+        counts["episodes"] = args.episodes or 200
+    if args.eval_episodes or args.full:
+        counts["eval_episodes"] = args.eval_episodes or 100
     opts = QuickstartOptions(
-        out=Path(args.out), preset=args.preset, tasks=tasks, variants=variants,
-        episodes=args.episodes or (200 if args.full else 60), eval_episodes=args.eval_episodes or (100 if args.full else 30),
-        videos=args.videos, workers=args.workers, overrides=list(args.overrides) + list(getattr(args, "extra_overrides", [])),
+        out=Path(args.out), preset=args.preset, tasks=tasks, variants=variants, videos=args.videos, workers=args.workers,
+        overrides=list(args.overrides) + list(getattr(args, "extra_overrides", [])), **counts,
     )
     from himem.envs import get_task
 

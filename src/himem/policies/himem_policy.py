@@ -61,6 +61,7 @@ class HiMemPolicy:
             raise ConfigError(f"update_memory: expected 'every_step' or 'on_query', got {update_memory!r}")
         if temporal_ensemble is not None and temporal_ensemble < 0:
             raise ConfigError(f"temporal_ensemble: expected a weight m >= 0 (ACT uses 0.01) or None, got {temporal_ensemble}")
+        torch.set_flush_denormal(True)  # denormals make CPU inference of small models 10-30x slower (process-wide)
         self.cfg, self.device = cfg, torch.device(device)
         self.model = model.to(self.device).eval()
         self.norm_stats = norm_stats

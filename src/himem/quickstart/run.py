@@ -27,6 +27,21 @@ DEFAULT_TASKS = ("observe_and_pick_up", "put_back_block", "press_button", "pick_
 VARIANTS = ("himem", "no_memory", "no_stage2", "dense_history")
 DEFAULT_VARIANTS = ("himem", "no_memory")
 
+# The quickstart's compute budget per preset (30 min on 2 CPU cores for the default run), applied before the
+# user's overrides (which win). Measured with denormals flushed (see Pipeline.__init__), 2 cores:
+#   32 px frames: Stage I ~16 it/s (B=32), Stage II pretraining ~6 it/s (B=32), Stage III ~2 it/s teacher-forced and
+#   ~1-1.5 it/s after warmup (B=8 whole episodes, padded to the longest task, ~80 steps).
+# data.window=0 trains Stage III on whole episodes (the bank starts empty at every window start, so a window must
+# hold both the cue and the step that needs it: put_back_block spans ~75 steps).
+PRESET_OVERRIDES: dict[str, list[str]] = {
+    "cpu": [
+        "data.image_size=32", "data.window=0",
+        "train1.steps=300", "train1.batch_size=32",
+        "skills.steps=300", "train2.steps=600", "train2.batch_size=32",
+        "train3.steps=800", "train3.batch_size=8", "memory.teacher_warmup_steps=300",
+    ],
+}
+
 
 @dataclass
 class QuickstartOptions:
@@ -72,7 +87,8 @@ class Pipeline:
         self.done.mkdir(parents=True, exist_ok=True)
         self.timings: dict[str, float] = {}
         cfg = get_preset(opts.preset)
-        self.cfg: HiMemConfig = apply_overrides(cfg, [f"data.store={self.data}", *opts.overrides])
+        budget = PRESET_OVERRIDES.get(opts.preset, [])
+        self.cfg: HiMemConfig = apply_overrides(cfg, [f"data.store={self.data}", *budget, *opts.overrides])
         self.image_size = self.cfg.data.image_size  # frames are rendered at the size the models train on
 
     def step(self, name: str, fn: Callable[[], Any]) -> Any:

@@ -433,6 +433,9 @@ def train(cfg, run: str | os.PathLike, resume: bool = False, progress: bool = Tr
     ``discovery_stop_at`` / ``stop_at`` stop discovery / pretraining early with a checkpoint (as an
     interruption would); a stopped discovery returns its checkpoint before unfolding.
     """
+    import torch
+
+    torch.set_flush_denormal(True)  # denormal floats make small CPU models 10-30x slower late in training
     disc_ckpt, done = discover(cfg, run, resume=resume, progress=progress, stop_at=discovery_stop_at)
     if not done:
         return disc_ckpt

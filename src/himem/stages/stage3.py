@@ -193,6 +193,9 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     from himem.train.loop import Trainer
     from himem.train.seed import seed_everything
 
+    import torch
+
+    torch.set_flush_denormal(True)  # denormal floats make small CPU models 10-30x slower late in training
     run = Path(run)
     if not cfg.data.store:
         raise DataError("data.store is empty; pass --store DIR (or data.store=DIR) pointing at an episode store")
