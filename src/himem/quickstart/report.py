@@ -93,7 +93,7 @@ def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[s
         lines += [f"## {title}", ""]
         for p in paths:
             rel = Path(p).relative_to(out_dir) if Path(p).is_absolute() and str(p).startswith(str(out_dir)) else Path(p)
-            lines.append(f"![{rel.name}]({rel})" if str(rel).endswith(".png") else f"- [{rel.name}]({rel})")
+            lines.append(f"![{rel.name}]({rel})" if str(rel).endswith(".png") else f"- [{rel.parent.name}/{rel.name}]({rel})")
         lines.append("")
     if notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
