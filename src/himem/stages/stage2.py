@@ -23,7 +23,6 @@ per episode and item and returns only their o_{t+1} and Phi_{t+1}; L_motion is t
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -35,6 +34,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from himem import constants as C
+from himem.stages.stage1 import file_hash  # one hash helper for checkpoint/manifest keys
 from himem.data.store import EpisodeStore, atomic_write_text
 from himem.errors import DataError, StaleCacheError
 from himem.models import skills as S
@@ -43,12 +43,6 @@ SKILLS_FORMAT = "himem-skills"
 SKILLS_VERSION = 1
 
 
-def _file_hash(path: Path) -> str:
-    h = hashlib.blake2b(digest_size=16)
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # ---- (a) discovery data ----------------------------------------------------------------------------
@@ -187,7 +181,7 @@ class SkillLabelSource:
         if store is not None and m.get("store_fingerprint") != store.fingerprint():
             raise StaleCacheError(f"skill labels {self.root} are stale (the store changed since discovery); re-run `{self.refresh}`")
         lat = Path(latents_root) if latents_root is not None else self.root.parent / "latents"
-        if (lat / "manifest.json").exists() and _file_hash(lat / "manifest.json") != m.get("latents_hash"):
+        if (lat / "manifest.json").exists() and file_hash(lat / "manifest.json") != m.get("latents_hash"):
             raise StaleCacheError(f"skill labels {self.root} are stale (Z^l in {lat} were re-extracted); re-run `{self.refresh}`")
         missing = [i for i in m["episodes"] if not (self.root / f"{i:06d}.safetensors").exists()]
         if missing:
@@ -383,8 +377,8 @@ def discover(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     if trainer.step < sk.steps:
         return disc_ckpt, False
     skills_root = run / "skills"
-    disc_hash = _file_hash(Path(disc_ckpt) / "model.safetensors")
-    lat_hash = _file_hash(run / "latents" / "manifest.json")
+    disc_hash = file_hash(Path(disc_ckpt) / "model.safetensors")
+    lat_hash = file_hash(run / "latents" / "manifest.json")
     if (skills_root / "manifest.json").exists():
         m = json.loads((skills_root / "manifest.json").read_text())
         if m.get("discovery_hash") == disc_hash and m.get("latents_hash") == lat_hash and m.get("store_fingerprint") == store.fingerprint():
@@ -421,7 +415,7 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     pds = policy_dataset(cfg, store, stats, train_eps, latents, labels)
     policy = LatentPolicy(cfg, store.proprio_dim, latents.latent_dim, cfg.skills.skill_dim)
     full = {**to_dict(cfg), "_stage2": {"part": "policy", "store_fingerprint": store.fingerprint(), "train_episodes": train_eps,
-                                        "val_episodes": val_eps, "window": pds.L, "skills_hash": _file_hash(run / "skills" / "manifest.json")}}
+                                        "val_episodes": val_eps, "window": pds.L, "skills_hash": file_hash(run / "skills" / "manifest.json")}}
     pt = Trainer(policy, pds, cfg.train2, run / "stage2", full, norm_stats=stats, seed=cfg.seed, progress=progress, desc="stage2/policy")
     return pt.fit(resume=resume, stop_at=stop_at)
 
