@@ -34,10 +34,10 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from himem import constants as C
-from himem.stages.stage1 import file_hash  # one hash helper for checkpoint/manifest keys
 from himem.data.store import EpisodeStore, atomic_write_text
 from himem.errors import DataError, StaleCacheError
 from himem.models import skills as S
+from himem.stages.stage1 import file_hash  # one hash helper for checkpoint/manifest keys
 
 SKILLS_FORMAT = "himem-skills"
 SKILLS_VERSION = 1
