@@ -12,6 +12,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium")
 
+from expert_rollout import run_expert  # tests/envs is on sys.path under pytest
+
 from himem.envs import MEMORY_TASKS, TASKS, make_env
 from himem.envs.experts import make_expert
 from himem.errors import ConfigError
@@ -20,19 +22,6 @@ pytestmark = pytest.mark.sim
 SIZE = 24
 
 
-def _run(env, seed, cue=None, max_steps=None):
-    ex = make_expert(env)
-    obs, info = env.reset(seed=seed, options=None if cue is None else {"cue": cue})
-    ex.reset(seed)
-    obs_list, acts, infos, done = [obs], [], [info], False
-    while not done:
-        a = ex.select_action(obs)
-        obs, _, term, trunc, info = env.step(a)
-        obs_list.append(obs)
-        acts.append(a)
-        infos.append(info)
-        done = term or trunc or (max_steps is not None and len(acts) >= max_steps)
-    return obs_list, acts, infos
 
 
 def _same(o1, o2) -> bool:
@@ -48,8 +37,8 @@ def test_memory_property(task, mode):
     delay = 4 if mode == "wait" else 10
     env = make_env(task, image_size=SIZE, delay=delay, delay_mode=mode)
     c0, c1 = env.task.test_cues
-    oa, aa, ia = _run(env, 3, c0)
-    ob, ab, ib = _run(env, 3, c1)
+    oa, aa, ia = run_expert(env, 3, c0)
+    ob, ab, ib = run_expert(env, 3, c1)
     assert ia[-1]["success"] and ib[-1]["success"]
     h = ia[-1]["cue_hidden_step"]
     assert h > 0 and h == ib[-1]["cue_hidden_step"]
@@ -64,21 +53,21 @@ def test_memory_property(task, mode):
 @pytest.mark.parametrize("task", list(TASKS))
 def test_expert_succeeds(task):
     env = make_env(task, image_size=SIZE, render=False)
-    ok = [_run(env, seed)[2][-1]["success"] for seed in range(10)]
+    ok = [run_expert(env, seed)[2][-1]["success"] for seed in range(10)]
     assert sum(ok) >= 9, f"{task}: expert solved {sum(ok)}/10"
 
 
 @pytest.mark.parametrize("task", MEMORY_TASKS)
 def test_expert_succeeds_with_distractor(task):
     env = make_env(task, image_size=SIZE, render=False, delay_mode="distractor")
-    ok = [_run(env, seed)[2][-1]["success"] for seed in range(10)]
+    ok = [run_expert(env, seed)[2][-1]["success"] for seed in range(10)]
     assert sum(ok) >= 9, f"{task}: expert solved {sum(ok)}/10"
 
 
 def test_deterministic_and_cue_keeps_layout():
     env = make_env("observe_and_pick_up", image_size=SIZE)
-    o1, a1, _ = _run(env, 7)
-    o2, a2, _ = _run(env, 7)
+    o1, a1, _ = run_expert(env, 7)
+    o2, a2, _ = run_expert(env, 7)
     assert len(o1) == len(o2) and all(_same(x, y) for x, y in zip(o1, o2))
     assert all(np.array_equal(x, y) for x, y in zip(a1, a2))
     oa, _ = env.reset(seed=11, options={"cue": 0})
@@ -92,7 +81,7 @@ def test_deterministic_and_cue_keeps_layout():
 
 def test_distractor_rules():
     env = make_env("observe_and_pick_up", image_size=SIZE, render=False, delay_mode="distractor")
-    _, _, infos = _run(env, 2)
+    _, _, infos = run_expert(env, 2)
     assert infos[-1]["success"] and any(i["distract"] for i in infos) and not infos[-1]["distract"]
     env.reset(seed=2)  # pressing the side button when the lamp is not blue fails
     x = make_expert(env)
@@ -148,7 +137,7 @@ def test_swap_needs_memory_middle_state_is_shared():
     env = make_env("swap_blocks", image_size=SIZE, render=False, delay=2)
     mids = []
     for cue in (0, 1):
-        _, _, infos = _run(env, 5, cue, max_steps=None)
+        _, _, infos = run_expert(env, 5, cue, max_steps=None)
         h = infos[-1]["cue_hidden_step"]
         env.reset(seed=5, options={"cue": cue})
         ex = make_expert(env)

@@ -11,8 +11,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium")
 
+from expert_rollout import run_expert  # tests/envs is on sys.path under pytest
+
 from himem.envs import make_env
-from himem.envs.experts import make_expert
 from himem.envs.perturb import DIMENSIONS, PERTURBATIONS, corrupt, gaussian_blur, parse_spec, perturbation
 from himem.errors import ConfigError
 
@@ -21,19 +22,6 @@ SIZE = 24
 STRONGEST = {d: max(PERTURBATIONS[d]) for d in DIMENSIONS}
 
 
-def _run(env, seed, cue=None):
-    ex = make_expert(env)
-    obs, info = env.reset(seed=seed, options=None if cue is None else {"cue": cue})
-    ex.reset(seed)
-    obs_list, acts, infos, done = [obs], [], [info], False
-    while not done:
-        a = ex.select_action(obs)
-        obs, _, term, trunc, info = env.step(a)
-        obs_list.append(obs)
-        acts.append(a)
-        infos.append(info)
-        done = term or trunc
-    return obs_list, acts, infos
 
 
 def _same(o1, o2) -> bool:
@@ -46,15 +34,15 @@ def _same(o1, o2) -> bool:
 def test_expert_unaffected_at_strongest_level(task, dim):
     render = dim in ("noise", "camera")  # the rendered paths that could raise; the expert never reads images
     env = make_env(task, image_size=16, render=render, perturb=perturbation(dim, STRONGEST[dim]))
-    ok = [_run(env, 1_000_000 + s)[2][-1]["success"] for s in range(4)]
+    ok = [run_expert(env, 1_000_000 + s)[2][-1]["success"] for s in range(4)]
     assert sum(ok) == 4, f"{task} under {dim}:{STRONGEST[dim]}: expert solved {sum(ok)}/4"
 
 
 def test_deterministic_given_seed_and_seed_dependent():
     p = {**parse_spec("noise:3,layout:3,robot_init:3,language:3")}
     env = make_env("press_button", image_size=SIZE, perturb=p)
-    a, _, _ = _run(env, 5)
-    b, _, _ = _run(env, 5)
+    a, _, _ = run_expert(env, 5)
+    b, _, _ = run_expert(env, 5)
     assert len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
     c, _ = env.reset(seed=6)
     assert not np.array_equal(c["images"]["front"], a[0]["images"]["front"]) and c["proprio"][0] != a[0]["proprio"][0]
@@ -66,8 +54,8 @@ def test_memory_property_survives_perturbations(task):
     p = parse_spec("noise:2,layout:3,robot_init:2,light:2,background:3,camera:1")
     env = make_env(task, image_size=SIZE, delay=4, perturb=p)
     c0, c1 = env.task.test_cues
-    oa, aa, ia = _run(env, 3, c0)
-    ob, ab, ib = _run(env, 3, c1)
+    oa, aa, ia = run_expert(env, 3, c0)
+    ob, ab, ib = run_expert(env, 3, c1)
     assert ia[-1]["success"] and ib[-1]["success"]
     h = ia[-1]["cue_hidden_step"]
     d = next(t for t in range(h, min(len(aa), len(ab))) if not np.array_equal(aa[t], ab[t]))
