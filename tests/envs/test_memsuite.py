@@ -12,7 +12,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium")
 
-from expert_rollout import run_expert  # tests/envs is on sys.path under pytest
+from expert_rollout import cue_blind_stretch, run_expert, same_obs  # tests/envs is on sys.path under pytest
 
 from himem.envs import MEMORY_TASKS, TASKS, make_env
 from himem.envs.experts import make_expert
@@ -24,30 +24,27 @@ SIZE = 24
 
 
 
-def _same(o1, o2) -> bool:
-    return np.array_equal(o1["proprio"], o2["proprio"]) and all(np.array_equal(o1["images"][c], o2["images"][c]) for c in o1["images"])
+_same = same_obs
 
 
 @pytest.mark.parametrize("mode", ["wait", "distractor"])
 @pytest.mark.parametrize("task", MEMORY_TASKS)
 def test_memory_property(task, mode):
-    """Cue-only variants: identical frames + proprio from the cue hiding to the first differing action, >= delay steps.
-
-    With the distractor delay, the delay is the cue-independent side-button press (10 steps)."""
-    delay = 4 if mode == "wait" else 10
+    """Cue-only variants, aligned at the cue hiding: identical frames + proprio up to the first differing action,
+    for at least the delay. With the distractor delay, the delay is the cue-independent side-button press."""
+    delay = 4 if mode == "wait" else 8  # the distractor: press the side button and come back, >= 8 steps
     env = make_env(task, image_size=SIZE, delay=delay, delay_mode=mode)
     c0, c1 = env.task.test_cues
-    oa, aa, ia = run_expert(env, 3, c0)
-    ob, ab, ib = run_expert(env, 3, c1)
+    a, b = run_expert(env, 3, c0), run_expert(env, 3, c1)
+    (oa, aa, ia), (ob, ab, ib) = a, b
     assert ia[-1]["success"] and ib[-1]["success"]
-    h = ia[-1]["cue_hidden_step"]
-    assert h > 0 and h == ib[-1]["cue_hidden_step"]
-    assert any(not _same(oa[t], ob[t]) for t in range(h)), "the cue never showed: the variants look the same before hiding"
-    d = next((t for t in range(h, min(len(aa), len(ab))) if not np.array_equal(aa[t], ab[t])), None)
+    ha, hb, d = cue_blind_stretch(a, b)
+    assert ha > 0 and hb > 0
+    assert any(not _same(oa[t], ob[t]) for t in range(min(ha, hb))), "the cue never showed: the variants look the same before hiding"
     assert d is not None, "the expert acts the same for both cues"
-    assert d - h >= delay, f"identical stretch {d - h} shorter than the delay {delay}"
-    for t in range(h, d + 1):
-        assert _same(oa[t], ob[t]), f"observation {t} differs between cues after the cue was hidden at {h}"
+    assert d >= delay, f"identical stretch {d} shorter than the delay {delay}"
+    for k in range(d + 1):
+        assert _same(oa[ha + k], ob[hb + k]), f"observation {k} steps after the cue was hidden differs between cues"
 
 
 @pytest.mark.parametrize("task", list(TASKS))

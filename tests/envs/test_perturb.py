@@ -11,7 +11,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium")
 
-from expert_rollout import run_expert  # tests/envs is on sys.path under pytest
+from expert_rollout import cue_blind_stretch, run_expert  # tests/envs is on sys.path under pytest
 
 from himem.envs import make_env
 from himem.envs.perturb import DIMENSIONS, PERTURBATIONS, corrupt, gaussian_blur, parse_spec, perturbation
@@ -50,18 +50,20 @@ def test_deterministic_given_seed_and_seed_dependent():
 
 @pytest.mark.parametrize("task", ["observe_and_pick_up", "put_back_block"])
 def test_memory_property_survives_perturbations(task):
-    """Cue-only variants stay byte-identical from the cue hiding to the first differing action, perturbed."""
-    p = parse_spec("noise:2,layout:3,robot_init:2,light:2,background:3,camera:1")
+    """Cue-only variants stay byte-identical from the cue hiding to the first differing action, perturbed.
+
+    Sensor noise is left out of the mix: its draws follow the absolute step, and with a displaced layout the two
+    variants may hide the cue at different steps, so their frames would match only up to the noise."""
+    p = parse_spec("layout:3,robot_init:2,light:2,background:3,camera:1")
     env = make_env(task, image_size=SIZE, delay=4, perturb=p)
     c0, c1 = env.task.test_cues
-    oa, aa, ia = run_expert(env, 3, c0)
-    ob, ab, ib = run_expert(env, 3, c1)
+    a, b = run_expert(env, 3, c0), run_expert(env, 3, c1)
+    (oa, _, ia), (ob, _, ib) = a, b
     assert ia[-1]["success"] and ib[-1]["success"]
-    h = ia[-1]["cue_hidden_step"]
-    d = next(t for t in range(h, min(len(aa), len(ab))) if not np.array_equal(aa[t], ab[t]))
-    assert d - h >= 4
-    assert all(_same(oa[t], ob[t]) for t in range(h, d + 1))
-    assert any(not _same(oa[t], ob[t]) for t in range(h))
+    ha, hb, d = cue_blind_stretch(a, b)
+    assert d is not None and d >= 4
+    assert all(_same(oa[ha + k], ob[hb + k]) for k in range(d + 1))
+    assert any(not _same(oa[t], ob[t]) for t in range(min(ha, hb)))
 
 
 def test_each_dimension_changes_what_it_should():

@@ -8,7 +8,12 @@ success rate, mean episode length and seconds per episode.
 
 Each stored episode has T = steps + 1 frames: the observation after the last action is kept, with
 its action row masked out (``action_mask[-1] = False``). Metadata: seed, cue, per-step expert phase
-(``phase``, ``phase_names``, ``segment``), ``cue_hidden_step`` and the env config.
+(``phase``, ``phase_names``, ``segment``), ``cue_hidden_step``, the execution noise and the env config.
+
+Execution noise (``--noise``, default 1 cm on half of the move steps): the environment executes a
+perturbed copy of the expert's motion and the store keeps the expert's own action, so the data shows
+the corrections a learned policy needs once it drifts off the expert's path (DART). ``--noise 0``
+records clean demonstrations.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from typing import Any
 HELP = "record scripted-expert demonstrations into a store"
 
 _W: dict[str, Any] = {}  # per-process env, expert and store
+DEFAULT_NOISE, DEFAULT_NOISE_PROB = 0.01, 0.5  # execution noise of `himem collect` (see record_episode)
 
 
 def add_arguments(p) -> None:
@@ -36,6 +42,10 @@ def add_arguments(p) -> None:
     p.add_argument("--seed-start", type=int, default=0, help="first collection seed (eval seeds start at 1_000_000)")
     p.add_argument("--instruction-split", default="train", choices=["train", "heldout", "all"])
     p.add_argument("--append", action="store_true", help="append to an existing store with the same cameras/dims")
+    p.add_argument("--noise", type=float, default=DEFAULT_NOISE,
+                   help="std (m, per axis) of the execution noise on the expert's moves; the stored action stays the "
+                        "expert's, so the data shows recoveries (DART). 0 = clean demonstrations")
+    p.add_argument("--noise-prob", type=float, default=DEFAULT_NOISE_PROB, help="probability that a move step is perturbed")
 
 
 def _env_kwargs(args) -> dict:
@@ -43,7 +53,7 @@ def _env_kwargs(args) -> dict:
             "delay": args.delay, "delay_mode": args.delay_mode, "instruction_split": args.instruction_split}
 
 
-def _init(task: str, env_kwargs: dict, store_root: str) -> None:
+def _init(task: str, env_kwargs: dict, store_root: str, noise: tuple[float, float] = (0.0, 0.5)) -> None:
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -54,10 +64,32 @@ def _init(task: str, env_kwargs: dict, store_root: str) -> None:
     _W["env"] = env = make_env(task, **env_kwargs)
     _W["expert"] = make_expert(env)
     _W["store"] = EpisodeStore(store_root)
+    _W["noise"] = noise
 
 
-def record_episode(env, expert, seed: int):
-    """Roll the expert out once; returns (Episode or None if it failed, stats dict)."""
+def perturb_action(a, rng, noise: float, prob: float):
+    """DART-style execution noise: the motion rows [dx, dy, dz] of each *moving* arm get N(0, noise^2) per axis with
+    probability ``prob`` (a still arm is left alone, the grip is never touched; ``record_episode`` adds none
+    while the status lamp is red)."""
+    import numpy as np
+
+    a = np.array(a, np.float32, copy=True)
+    if noise <= 0 or prob <= 0:
+        return a
+    rows = a.reshape(-1, 4)
+    for r in rows:
+        if np.any(r[:3] != 0) and rng.random() < prob:
+            r[:3] += rng.normal(0.0, noise, 3).astype(np.float32)
+    return rows.reshape(-1)
+
+
+def record_episode(env, expert, seed: int, noise: float = 0.0, noise_prob: float = 0.5):
+    """Roll the expert out once; returns (Episode or None if it failed, stats dict).
+
+    ``noise`` > 0 (metres, per axis) executes a perturbed copy of the expert's motion (``perturb_action``) while
+    the stored action is the expert's own, so the demonstrations show how the expert recovers from small errors
+    (DART, Laskey et al. 2017); the expert is a feedback controller, so it corrects from wherever it lands.
+    """
     import numpy as np
 
     from himem.data.schema import Episode
@@ -69,9 +101,11 @@ def record_episode(env, expert, seed: int):
     frames = {c: [im] for c, im in obs["images"].items()}
     proprio, actions = [obs["proprio"]], []
     term = trunc = False
+    rng = np.random.default_rng([int(seed), 7919])
     while not (term or trunc):
         a = expert.select_action(obs)
-        obs, _, term, trunc, info = env.step(a)
+        held = env.unwrapped.world.hold_left > 0  # lamp red: any motion above 1 cm a step fails, so no noise
+        obs, _, term, trunc, info = env.step(a if held else perturb_action(a, rng, noise, noise_prob))
         actions.append(a)
         proprio.append(obs["proprio"])
         for c, im in obs["images"].items():
@@ -97,20 +131,21 @@ def record_episode(env, expert, seed: int):
             "seed": int(seed), "cue": int(u.cue), "cue_hidden_step": int(info["cue_hidden_step"]),
             "phase": [int(p) for p in expert.phases + expert.phases[-1:]], "phase_names": PHASE_NAMES,
             "segment": [int(s) for s in expert.segments + expert.segments[-1:]], "env": u.config(), "source": "scripted_expert",
+            "action_noise": {"std": float(noise), "prob": float(noise_prob)},
         },
     )
     return ep, stats
 
 
 def _collect_one(seed: int) -> dict:
-    ep, stats = record_episode(_W["env"], _W["expert"], seed)
+    ep, stats = record_episode(_W["env"], _W["expert"], seed, *_W["noise"])
     if ep is not None:
         stats["index"] = _W["store"].append(ep)
     return stats
 
 
 def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_start: int = 0, append: bool = False,
-            progress: bool = True, **env_kwargs) -> dict:
+            progress: bool = True, noise: float = DEFAULT_NOISE, noise_prob: float = DEFAULT_NOISE_PROB, **env_kwargs) -> dict:
     import multiprocessing as mp
 
     import numpy as np
@@ -122,6 +157,8 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
 
     if episodes < 1 or workers < 1:
         raise ConfigError(f"--episodes and --workers must be >= 1, got {episodes} and {workers}")
+    if not (noise >= 0 and 0 <= noise_prob <= 1):
+        raise ConfigError(f"--noise must be >= 0 (metres) and --noise-prob in [0, 1], got {noise} and {noise_prob}")
     probe = make_env(task, render=False, **env_kwargs)
     H = probe.image_size
     store = EpisodeStore.create(out, cameras={c: (H, H) for c in probe.cameras}, proprio_dim=probe.proprio_dim,
@@ -136,9 +173,9 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
     bar = tqdm(total=episodes, desc=f"collect {task}", unit="ep", disable=not progress)
     pool = None
     if workers > 1:
-        pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(task, env_kwargs, str(store.root)))
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(task, env_kwargs, str(store.root), (noise, noise_prob)))
     else:
-        _init(task, env_kwargs, str(store.root))
+        _init(task, env_kwargs, str(store.root), (noise, noise_prob))
     try:
         while sum(s["success"] for s in stats) < episodes and len(stats) < max_attempts:
             need = min(episodes - sum(s["success"] for s in stats), max_attempts - len(stats))
@@ -165,7 +202,7 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
         "mean_episode_length": float(np.mean([s["length"] for s in ok])) if ok else 0.0,
         "seconds_per_episode": float(np.mean([s["seconds"] for s in stats])) if stats else 0.0,
         "wall_seconds": time.perf_counter() - t0, "workers": workers, "store_size_before": before,
-        "seeds_stored": sorted(s["seed"] for s in ok), "env": env_cfg,
+        "seeds_stored": sorted(s["seed"] for s in ok), "env": env_cfg, "action_noise": {"std": noise, "prob": noise_prob},
     }
     atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=2))
     return summary
@@ -173,7 +210,7 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
 
 def main(args) -> int:
     s = collect(args.task, args.episodes, args.out, workers=args.workers, seed_start=args.seed_start, append=args.append,
-                **_env_kwargs(args))
+                noise=args.noise, noise_prob=args.noise_prob, **_env_kwargs(args))
     print(f"stored {s['episodes_stored']}/{s['episodes_requested']} episodes of {s['task']} in {args.out} "
           f"(expert success {s['expert_success_rate']:.3f} over {s['attempts']} attempts, mean length "
           f"{s['mean_episode_length']:.1f} steps, {s['seconds_per_episode']:.2f} s/episode)")

@@ -1,9 +1,14 @@
 """Scripted experts of the memory suite: read the simulator state, act through the Policy protocol.
 
-Every motion primitive has a fixed number of steps (a transit is always 6 steps, a descent 2, ...),
-whatever the distance, so two episodes that differ only in the cue stay step-aligned, and the expert
-holds still (zero motion, unchanged grip) whenever the status lamp is red. The cue is read from the
-simulator only at the step that needs it.
+Every motion primitive is a speed-limited feedback controller: from offset ``d`` to its target it moves
+``d / ceil(|d| / SPEED)`` (equal steps of at most 5 cm that land exactly), and ends once within a tolerance (``COARSE_TOL``
+for a waypoint such as the hover point above a block, ``FINE_TOL`` where precision matters: the descent
+to a grasp, a release, a press, the return home). So the action depends only on where the gripper is
+relative to its target, never on how long the primitive has run, and the expert recovers from wherever a
+disturbance leaves it (``himem collect --noise`` relies on this, see ``himem.cli.collect.record_episode``).
+Two episodes that differ only in the cue act identically up to the first action that uses the cue. The
+expert holds still (zero motion, unchanged grip) whenever the status lamp is red, and reads the cue from
+the simulator only at the step that needs it.
 
 Phases: ``PHASE_NAMES`` is one vocabulary for all tasks; ``expert.phases[t]`` is the phase of the
 action at step t and ``expert.segments[t]`` a counter that increases at every new primitive (two
@@ -23,7 +28,10 @@ from himem.envs.memsuite.core import quantize
 
 PHASE_NAMES = ["observe", "wait", "reach", "grasp", "lift", "carry", "release", "retreat", "home", "press", "distract"]
 HOVER = 0.12
-TRANSIT, VERT = 6, 2
+TRANSIT, VERT = 20, 8  # step caps of a transit / a vertical move (undisturbed, reached after ceil(distance / SPEED))
+SPEED = 0.05  # m per step of a move primitive
+FINE_TOL = 0.005  # a move that must end precisely (descend to grasp, release, press, home): done within 5 mm
+COARSE_TOL = 0.015  # a move to a waypoint (hover above a target, lift, retreat): done within 1.5 cm
 
 
 class ScriptedExpert:
@@ -72,10 +80,19 @@ class ScriptedExpert:
             a[arm, 3] = 1.0 if close else -1.0
         return a.reshape(-1)
 
-    def move(self, arm: int, target, n: int, close: bool | None = None):
+    def move(self, arm: int, target, n: int, close: bool | None = None, tol: float = FINE_TOL):
+        """Go to ``target`` at up to ``SPEED`` m a step (the last step covers the rest): the action depends only on
+        the offset target - position, never on the time spent in the primitive. Done once within ``tol`` (m); ``n``
+        caps the steps. Undisturbed, every move ends exactly on its target (the last step covers the rest)."""
         target = quantize(target)
-        for i in range(n):
-            yield self._act(arm, (target - self.w.arms[arm].pos) / (n - i), close)
+        for _ in range(n):
+            off = target - self.w.arms[arm].pos
+            dist = float(np.linalg.norm(off))
+            if dist <= tol:
+                return
+            # equal steps of at most SPEED that land exactly: no intermediate point comes closer than SPEED / 2
+            # (so e.g. the world's 1 cm "back home" box is entered only by the final step)
+            yield self._act(arm, off / np.ceil(dist / SPEED - 1e-6), close)
 
     def grip(self, arm: int, close: bool, n: int):
         for _ in range(n):
@@ -91,6 +108,7 @@ class ScriptedExpert:
             else:
                 self.phase("distract")
                 yield from self.press(0, self.pos("side"), phases=False)
+                yield from self.move(0, self.w.homes[0], TRANSIT, close=False)  # and back to the start pose
 
     def observe(self):
         self.phase("observe")
@@ -102,22 +120,22 @@ class ScriptedExpert:
         x, y, z = pos
         z = z if grasp_z is None else grasp_z
         self.phase("reach")
-        yield from self.move(arm, (x, y, HOVER), TRANSIT, close=False)
+        yield from self.move(arm, (x, y, HOVER), TRANSIT, close=False, tol=COARSE_TOL)
         yield from self.move(arm, (x, y, z), VERT, close=False)
         self.phase("grasp")
         yield from self.grip(arm, True, 2)
         self.phase("lift")
-        yield from self.move(arm, (x, y, HOVER), VERT, close=True)
+        yield from self.move(arm, (x, y, HOVER), VERT, close=True, tol=COARSE_TOL)
 
     def place(self, arm: int, xy, z: float):
         self.phase("carry")
-        yield from self.move(arm, (xy[0], xy[1], HOVER), TRANSIT, close=True)
+        yield from self.move(arm, (xy[0], xy[1], HOVER), TRANSIT, close=True, tol=COARSE_TOL)
         yield from self.move(arm, (xy[0], xy[1], z), VERT, close=True)
         self.phase("release")
         yield from self.grip(arm, False, 1)
         yield from self.wait()  # e.g. feedback after a trial, then the delay (a home request is not waited for here)
         self.phase("retreat")
-        yield from self.move(arm, (xy[0], xy[1], HOVER), VERT, close=False)
+        yield from self.move(arm, (xy[0], xy[1], HOVER), VERT, close=False, tol=COARSE_TOL)
 
     def home(self, arm: int):
         self.phase("home")
@@ -129,12 +147,12 @@ class ScriptedExpert:
         if reach:
             if phases:
                 self.phase("reach")
-            yield from self.move(arm, (x, y, 0.1), TRANSIT, close=False)
+            yield from self.move(arm, (x, y, 0.1), TRANSIT, close=False, tol=COARSE_TOL)
         for _ in range(times):
             if phases:
                 self.phase("press")
             yield from self.move(arm, (x, y, 0.015), VERT, close=False)
-            yield from self.move(arm, (x, y, 0.1), VERT, close=False)
+            yield from self.move(arm, (x, y, 0.1), VERT, close=False, tol=COARSE_TOL)
 
     def pos(self, name: str) -> np.ndarray:
         return self.w.objs[name].pos.copy()
