@@ -147,3 +147,47 @@ def test_frozen_encoder_feature_cache_matches_the_live_encoder(tmp_path):
         if k.startswith("encoder."):
             assert torch.equal(state[k], v), k
     assert not torch.equal(state["action_decoder.head.weight"], model.state_dict()["action_decoder.head.weight"])
+
+
+@pytest.mark.parametrize("teacher", [True, False])
+def test_trimmed_batches_give_the_untrimmed_loss(tmp_path, teacher):
+    """Length-grouped Stage III batches are cut after their own longest episode; the loss must not change."""
+    from torch.utils.data import default_collate
+
+    from himem.data.synthetic import make_episode
+
+    cfg, _ = setup(tmp_path, window=0)
+    from himem.data.store import EpisodeStore
+
+    store = EpisodeStore(cfg.data.store)  # 3 episodes of T = 20
+    store.append(make_episode(T=34, size=32, cameras=cfg.data.cameras, seed=9))
+    sources = {C.LATENT_L: FakeSource(cfg.tokenizer.latent_dim, 34), C.LATENT_H: FakeSource(cfg.skills.skill_dim, 34),
+               C.BOUNDARY: FakeSource(None, 34, boundary=True)}
+    sources = {k: _Clip(v, store) for k, v in sources.items()}
+    ds = stage3.build_dataset(cfg, store, None, store.episode_indices(), sources)
+    assert ds.L == 34 + cfg.data.chunk - 1 and ds.item_lengths() == [20, 20, 20, 34]
+    items = [ds[k] for k in range(3)]
+    full, cut = default_collate(items), stage3.trim_collate(cfg.data.chunk)(items)
+    assert cut[C.OBS_IMAGES].shape[1] == 20 + cfg.data.chunk - 1 < full[C.OBS_IMAGES].shape[1]
+    assert cut[C.OBS_INSTRUCTION] == full[C.OBS_INSTRUCTION]
+    torch.manual_seed(0)
+    model = stage3.build_model(cfg, store, standin_submodules).eval()
+    model.on_step(0 if teacher else 10)
+    with torch.no_grad():
+        l_full, m_full = model(full)
+        l_cut, m_cut = model(cut)
+    assert torch.allclose(l_full, l_cut, atol=1e-5), (l_full, l_cut)
+    assert torch.allclose(m_full["loss/act"], m_cut["loss/act"], atol=1e-6)
+    # the long episode's batch keeps its length
+    assert stage3.trim_collate(cfg.data.chunk)([ds[3]])[C.OBS_IMAGES].shape[1] == ds.L
+
+
+class _Clip:
+    """FakeSource rows cut to each episode's own T - 1 transitions."""
+
+    def __init__(self, src, store):
+        self.src, self.store = src, store
+
+    def read(self, ep, start, stop):
+        T = self.store.info(ep).length
+        return self.src.read(ep, start, min(stop, T - 1))

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -154,3 +155,23 @@ def test_torchrun_ddp_two_ranks_identical_weights(tmp_path):
     state, config, _ = ckpt.load_checkpoint(tmp_path / "run")
     assert config["p"] == 1
     assert json.loads((ckpt.latest_checkpoint(tmp_path / "run") / "train_state.json").read_text())["world_size"] == 2
+
+
+def test_length_grouped_batches_cover_each_epoch_and_resume_exactly():
+    lengths = [(7 * i) % 23 + 1 for i in range(40)]
+    b = ResumableBatches(40, 4, seed=1, lengths=lengths, group=5)
+    it = iter(b)
+    epoch = [next(it) for _ in range(10)]
+    assert sorted(i for bb in epoch for i in bb) == list(range(40))
+    # within a group of 5 batches items are sorted by length, so a batch spans far less than the whole range
+    spread = np.mean([max(lengths[i] for i in bb) - min(lengths[i] for i in bb) for bb in epoch])
+    plain = ResumableBatches(40, 4, seed=1)
+    pit = iter(plain)
+    plain_spread = np.mean([max(lengths[i] for i in bb) - min(lengths[i] for i in bb) for bb in (next(pit) for _ in range(10))])
+    assert spread < 0.5 * plain_spread
+    # deterministic, and a restart from a saved (epoch, offset) continues the same sequence
+    again = iter(ResumableBatches(40, 4, seed=1, lengths=lengths, group=5))
+    assert [next(again) for _ in range(10)] == epoch
+    nxt = [next(it) for _ in range(3)]
+    resumed = iter(ResumableBatches(40, 4, seed=1, lengths=lengths, group=5, epoch=1, offset=0))
+    assert [next(resumed) for _ in range(3)] == nxt

@@ -83,7 +83,7 @@ def _cpu() -> HiMemConfig:
         flow=_flow.PRESETS["cpu"], tokenizer=_tok.PRESETS["cpu"], skills=_skills.PRESETS["cpu"], policy=_policy.PRESETS["cpu"], memory=_memory.PRESETS["cpu"],
         train1=TrainConfig(steps=1500, batch_size=64, lr=1e-3, warmup_steps=50),
         train2=TrainConfig(steps=1500, batch_size=64, lr=1e-3, warmup_steps=50),
-        train3=TrainConfig(steps=2000, batch_size=16, lr=5e-4, warmup_steps=100),
+        train3=TrainConfig(steps=2000, batch_size=16, lr=5e-4, warmup_steps=100, group_by_length=16),
     )
 
 
@@ -94,7 +94,7 @@ def _paper() -> HiMemConfig:
         flow=_flow.PRESETS["paper"], tokenizer=_tok.PRESETS["paper"], skills=_skills.PRESETS["paper"], policy=_policy.PRESETS["paper"], memory=_memory.PRESETS["paper"],
         train1=TrainConfig(steps=100_000, batch_size=64, lr=1e-4, warmup_steps=2000, save_every=5000),
         train2=TrainConfig(steps=100_000, batch_size=32, lr=5e-5, warmup_steps=2000, save_every=5000),
-        train3=TrainConfig(steps=50_000, batch_size=8, lr=2e-5, warmup_steps=1000, save_every=5000),
+        train3=TrainConfig(steps=50_000, batch_size=8, lr=2e-5, warmup_steps=1000, save_every=5000, group_by_length=16),
     )
 
 

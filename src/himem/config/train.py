@@ -25,6 +25,8 @@ class TrainConfig:
     device: str = "auto"  # "auto" (cuda if available), "cpu" or "cuda"
     threads: int = 0  # torch intra-op threads on CPU (0 = leave torch's default)
     distributed: str = "ddp"  # under torchrun: "ddp" or "fsdp"
+    group_by_length: int = 0  # > 0: batches of similar-length items, sorted within groups of this many batches
+    # (dataset.item_lengths()); with a trimming collate (Stage III) a batch costs its own longest item, not the store's
 
     def __post_init__(self):
         check(self.steps >= 1, "train.steps", f"expected >= 1, got {self.steps}")
@@ -39,3 +41,4 @@ class TrainConfig:
         check(self.log_every >= 1, "train.log_every", f"expected >= 1, got {self.log_every}")
         check(self.device in ("auto", "cpu", "cuda"), "train.device", f"expected auto|cpu|cuda, got {self.device!r}")
         check(self.distributed in ("ddp", "fsdp"), "train.distributed", f"expected ddp|fsdp, got {self.distributed!r}")
+        check(self.group_by_length >= 0, "train.group_by_length", f"expected >= 0 (0 = random batches), got {self.group_by_length}")

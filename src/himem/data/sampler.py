@@ -78,6 +78,10 @@ class WindowDataset(Dataset):
             for i in self.episodes:
                 self._mem[i] = self._load(i, 0, self.lengths[i])
 
+    def item_lengths(self) -> list[int]:
+        """Valid (unpadded) steps of every item, in index order (for length-grouped batches)."""
+        return [min(self.L, self.lengths[i] - s) for i, s in self.index]
+
     def _load(self, i: int, start: int, stop: int):
         ep = self.store.read_window(i, start, stop, cameras=self.cameras if self.load_images else [])
         return ep

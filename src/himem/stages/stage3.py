@@ -147,6 +147,29 @@ def window_length(cfg: HiMemConfig, store: EpisodeStore, episodes) -> int:
     return W + cfg.data.chunk - 1
 
 
+def trim_collate(chunk: int) -> Callable[[list[dict]], dict]:
+    """default_collate, then cut every (B, L, ...) tensor after the batch's last valid step + chunk - 1.
+
+    Items are padded to the longest episode of the store; a batch of short episodes (length-grouped batches,
+    ``train3.group_by_length``) then costs its own length. Every valid step stays a decision step with all its
+    chunk targets, and padded steps are masked out of every loss and never written to memory (causal model),
+    so the loss is the same as on the untrimmed batch (tested).
+    """
+    from torch.utils.data import default_collate
+
+    def collate(items: list[dict]) -> dict:
+        batch = default_collate(items)
+        pad = batch[C.PAD_MASK]  # (B, L)
+        L = pad.shape[1]
+        valid = pad.any(0).nonzero()
+        keep = min(L, (int(valid.max()) + 1 if valid.numel() else 1) + chunk - 1)
+        if keep < L:
+            batch = {k: (v[:, :keep] if hasattr(v, "ndim") and v.ndim >= 2 and v.shape[1] == L else v) for k, v in batch.items()}
+        return batch
+
+    return collate
+
+
 def build_dataset(cfg: HiMemConfig, store: EpisodeStore, stats: dict, episodes, sources: dict, load_images: bool = True):
     from himem.data.sampler import WindowDataset
 
@@ -230,5 +253,5 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     ds = build_dataset(cfg, store, stats, train_eps, sources, load_images=not use_feature_cache(cfg))
     full["_stage3"]["window_length"] = ds.L
     trainer = Trainer(model, ds, cfg.train3, out, full, norm_stats=stats, seed=cfg.seed, progress=progress,
-                      desc="stage3" if cfg.memory.enabled else "stage3_no_memory")
+                      collate_fn=trim_collate(cfg.data.chunk), desc="stage3" if cfg.memory.enabled else "stage3_no_memory")
     return trainer.fit(resume=resume, stop_at=stop_at)

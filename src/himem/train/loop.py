@@ -59,9 +59,15 @@ class ResumableBatches:
     """Endless seeded batches of indices: epoch e's order is a permutation seeded by (seed, e),
     sharded across ranks; the position (epoch, batch) is saved in checkpoints."""
 
-    def __init__(self, n: int, batch_size: int, seed: int, rank: int = 0, world: int = 1, epoch: int = 0, offset: int = 0):
+    def __init__(self, n: int, batch_size: int, seed: int, rank: int = 0, world: int = 1, epoch: int = 0, offset: int = 0,
+                 lengths: list[int] | None = None, group: int = 0):
         self.n, self.bs, self.seed, self.rank, self.world = n, batch_size, seed, rank, world
         self.epoch, self.offset = epoch, offset
+        # length grouping: each run of `group` batches of the permutation is sorted by item length (longest first)
+        # and re-cut, then the batch order is shuffled; deterministic in (seed, epoch), so resume stays exact
+        self.lengths, self.group = (list(lengths) if lengths is not None else None), int(group)
+        if self.lengths is not None and len(self.lengths) != n:
+            raise ValueError(f"ResumableBatches: {len(self.lengths)} lengths for {n} items")
 
     def batches_per_epoch(self) -> int:
         local = self.n // self.world
@@ -73,6 +79,14 @@ class ResumableBatches:
         local = perm[self.rank :: self.world][: max(1, self.n // self.world)]
         nb = self.batches_per_epoch()
         bs = min(self.bs, len(local))
+        local = local[: nb * bs]
+        if self.lengths is not None and self.group > 0:
+            span = bs * self.group
+            local = [i for g0 in range(0, len(local), span)
+                     for i in sorted(local[g0 : g0 + span], key=lambda i: -self.lengths[i])]
+            batches = [local[b * bs : (b + 1) * bs] for b in range(nb)]
+            order = torch.randperm(nb, generator=g).tolist()
+            return [batches[o] for o in order]
         return [local[b * bs : (b + 1) * bs] for b in range(nb)]
 
     def __iter__(self) -> Iterator[list[int]]:
@@ -150,7 +164,9 @@ class Trainer:
         )
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: lr_factor(s, cfg))
         self.step = 0
-        self.batches = ResumableBatches(len(dataset), cfg.batch_size, seed, self.rank, self.world)
+        lengths = dataset.item_lengths() if cfg.group_by_length and hasattr(dataset, "item_lengths") else None
+        self.batches = ResumableBatches(len(dataset), cfg.batch_size, seed, self.rank, self.world,
+                                        lengths=lengths, group=cfg.group_by_length)
         self.history: list[dict[str, float]] = []  # per optimizer step: loss + metrics (rank 0)
 
     def _wrap(self, module: torch.nn.Module) -> torch.nn.Module:
