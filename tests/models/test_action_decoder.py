@@ -76,3 +76,25 @@ def test_learns_a_tiny_latent_to_action_map(kind):
     assert loss.item() < first - (0.5 if kind == "gmm" else 0.5 * first)
     mse = (dec(z, x).actions - target).pow(2).mean().item()
     assert mse < 0.5 * target.pow(2).mean().item()
+
+
+@pytest.mark.parametrize("kind", ["deterministic", "gmm"])
+def test_chunk_discount_weights_positions(kind):
+    """chunk_discount = g: position k of the chunk counts g^k; g = 1 is the plain masked mean."""
+    dec = make(kind)
+    out = dec(torch.randn(B, T, K, DL), torch.randn(B, T, D))
+    target, mask = torch.randn(B, T, K, A), torch.rand(B, T, K) > 0.3
+    per = (out.actions - target).pow(2).mean(-1) if kind == "deterministic" else dec.nll(out, target)
+    m = mask.float()
+    assert torch.allclose(dec.loss(out, target, mask), (per * m).sum() / m.sum())
+    dec.cfg = MemoryConfig(decoder=kind, decoder_hidden=32, decoder_layers=1, gmm_components=3, chunk_discount=0.5)
+    w = m * 0.5 ** torch.arange(K).float()
+    assert torch.allclose(dec.loss(out, target, mask), (per * w).sum() / w.sum())
+    # a far-future error moves the discounted loss less than the same error on the first action
+    t_first, t_last = target.clone(), target.clone()
+    t_first[..., 0, :] += 3.0
+    t_last[..., K - 1, :] += 3.0
+    full = torch.ones_like(mask)
+    assert dec.loss(out, t_first, full) > dec.loss(out, t_last, full)
+    with pytest.raises(Exception, match="chunk_discount"):
+        MemoryConfig(chunk_discount=0.0)

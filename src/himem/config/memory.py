@@ -38,6 +38,9 @@ class MemoryConfig:
     #                          and reacts at once to cues such as the suite's hold lamp
     temporal_ensemble: float = -1.0  # inference: ACT temporal-ensembling weight m (e.g. 0.01); < 0 = off
     # ---- Stage III loss weights (Eq. app_ft_loss, app_gate_loss) -----------------------------------------------
+    chunk_discount: float = 1.0  # L_act weight of chunk position k is chunk_discount^k (1 = the paper's uniform mean).
+    # < 1 spends the decoder on the actions that are executed first (n_action_steps=1) rather than on far-future
+    # actions, which noisy demonstrations make unpredictable (measured on a BC probe: docs/stage3.md)
     alpha_h: float = 0.1  # alpha_h: weight of L_plan (skill latent MSE, auxiliary)
     alpha_l: float = 0.1  # alpha_l: weight of L_exec (latent chunk MSE, auxiliary)
     alpha_b: float = 0.1  # alpha_b: weight of L_bd (boundary-head BCE, auxiliary)
@@ -71,6 +74,7 @@ class MemoryConfig:
         check(self.n_action_steps >= 0, "memory.n_action_steps", f"expected >= 0 (0 = the chunk length K), got {self.n_action_steps}")
         check(self.gmm_min_std > 0, "memory.gmm_min_std", f"expected > 0, got {self.gmm_min_std}")
         check(self.gate_pos_weight > 0, "memory.gate_pos_weight", f"expected > 0 (1 = plain BCE), got {self.gate_pos_weight}")
+        check(0.0 < self.chunk_discount <= 1.0, "memory.chunk_discount", f"expected in (0, 1] (1 = uniform), got {self.chunk_discount}")
         for name in ("alpha_h", "alpha_l", "alpha_b", "alpha_m", "lambda_r", "lambda_w"):
             v = getattr(self, name)
             check(v >= 0, f"memory.{name}", f"loss weights must be >= 0, got {v}")

@@ -81,12 +81,16 @@ class ActionDecoder(nn.Module):
     def loss(self, out: ActionOutput, target: Tensor, mask: Tensor) -> Tensor:
         """L_act over valid chunk positions: target (B, T, K, A), mask (B, T, K) bool (labelled and inside).
 
-        deterministic: mean squared error per action dimension; gmm: NLL per action (summed over A), averaged.
+        deterministic: mean squared error per action dimension; gmm: NLL per action (summed over A), averaged over
+        the valid positions with weight ``memory.chunk_discount ** k`` at chunk position k (1: a plain mean).
         """
-        if self.cfg.decoder == "deterministic":
-            per = (out.actions - target).pow(2).mean(-1)  # (B, T, K)
+        per = (out.actions - target).pow(2).mean(-1) if self.cfg.decoder == "deterministic" else self.nll(out, target)  # (B, T, K)
+        gamma = getattr(self.cfg, "chunk_discount", 1.0)
+        if gamma == 1.0:
             return masked_mean(per, mask)
-        return masked_mean(self.nll(out, target), mask)
+        w = gamma ** torch.arange(per.shape[-1], device=per.device, dtype=per.dtype)  # (K,) position weights
+        m = mask.to(per.dtype) * w
+        return (per * m).sum() / m.sum().clamp(min=1e-8)
 
     @staticmethod
     def nll(out: ActionOutput, target: Tensor) -> Tensor:
