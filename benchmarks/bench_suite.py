@@ -1,13 +1,16 @@
 """Benchmark of the built-in suite: expert success over 100 seeds per task, and env speed at 64/96/128 px.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_suite.py [--episodes 100] [--speed-steps 300] [--render-experts] [--no-distractor]
+                                                       [--noisy-episodes 40] [--skip-speed]
 
 Expert success goes through the same rollout loop as ``himem eval --policy expert`` on the eval
 seeds (from 1_000_000), for every task with the waiting delay and for every memory task with the
 distractor delay too. By default the success episodes skip rendering (the expert reads simulator
 state, and frames do not change the simulation); ``--render-experts`` renders them too. Speed:
 ``env.step`` calls per second on one process with every camera of the task rendered (2 for single-arm
-tasks, 3 for the bimanual one), expert actions. Prints tables; writes benchmarks/results/suite.json.
+tasks, 3 for the bimanual one), expert actions. Noisy collection: the success rate and episode length of
+``himem collect``'s default execution noise (``record_episode``, collection seeds from 0) against clean
+demonstrations. Prints tables; writes benchmarks/results/suite.json.
 """
 
 from __future__ import annotations
@@ -46,6 +49,27 @@ def speed(task: str, size: int, steps: int) -> dict:
     return {"task": task, "size": size, "cameras": len(env.cameras), "steps": n, "steps_per_s": n / t_step}
 
 
+def noisy_collection(runs, episodes: int) -> list[dict]:
+    import numpy as np
+
+    from himem.cli.collect import DEFAULT_NOISE, DEFAULT_NOISE_PROB, record_episode
+    from himem.envs import make_env
+    from himem.envs.experts import make_expert
+
+    rows = []
+    for task, mode in runs:
+        env = make_env(task, image_size=64, render=False, delay_mode=mode)
+        ex = make_expert(env)
+        row = {"task": task, "delay_mode": mode, "episodes": episodes, "noise": DEFAULT_NOISE, "noise_prob": DEFAULT_NOISE_PROB}
+        for name, noise in (("clean", 0.0), ("noisy", DEFAULT_NOISE)):
+            st = [record_episode(env, ex, s, noise, DEFAULT_NOISE_PROB)[1] for s in range(episodes)]
+            row[f"{name}_success"] = float(np.mean([x["success"] for x in st]))
+            row[f"{name}_length"] = float(np.mean([x["length"] for x in st]))
+        rows.append(row)
+        env.close()
+    return rows
+
+
 def main() -> int:
     from himem.cli.eval import evaluate
     from himem.data.store import atomic_write_text
@@ -58,6 +82,8 @@ def main() -> int:
     p.add_argument("--sizes", default="64,96,128")
     p.add_argument("--render-experts", action="store_true")
     p.add_argument("--no-distractor", action="store_true", help="skip the memory tasks' distractor-delay rows")
+    p.add_argument("--noisy-episodes", type=int, default=40, help="episodes per task for the noisy-collection table (0 = skip)")
+    p.add_argument("--skip-speed", action="store_true", help="skip the env speed table")
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "suite.json"))
     a = p.parse_args()
     t_all = time.perf_counter()
@@ -76,7 +102,14 @@ def main() -> int:
                               ("episodes", "episodes"), ("success_rate", "success"), ("ci95", "95% Wilson CI"),
                               ("mean_length", "mean length")]))
 
-    sizes = [int(s) for s in a.sizes.split(",")]
+    noisy_rows = noisy_collection(runs, a.noisy_episodes) if a.noisy_episodes else []
+    if noisy_rows:
+        print("\nExpert under himem collect's execution noise vs clean (collection seeds 0..):")
+        print(format_table(noisy_rows, [("task", "task"), ("delay_mode", "delay mode"), ("episodes", "episodes"),
+                                        ("clean_success", "clean success"), ("noisy_success", "noisy success"),
+                                        ("clean_length", "clean length"), ("noisy_length", "noisy length")]))
+
+    sizes = [] if a.skip_speed else [int(s) for s in a.sizes.split(",")]
     speed_rows = []
     for size in sizes:
         per = [speed(t, size, a.speed_steps) for t in TASKS]
@@ -89,7 +122,7 @@ def main() -> int:
     print(format_table(speed_rows, [("size", "px"), ("single_arm_2cams", "single-arm, 2 cams"), ("bimanual_3cams", "bimanual, 3 cams"),
                                     ("min_steps_per_s", "slowest task"), ("min_task", "slowest")]))
     load = os.getloadavg()
-    res = {"expert": rows, "speed": speed_rows, "episodes": a.episodes, "render_experts": a.render_experts,
+    res = {"expert": rows, "noisy_collection": noisy_rows, "speed": speed_rows, "episodes": a.episodes, "render_experts": a.render_experts,
            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "loadavg": load, "mujoco_gl": os.environ.get("MUJOCO_GL")},
            "wall_seconds": time.perf_counter() - t_all}
     atomic_write_text(Path(a.out), json.dumps(res, indent=2))

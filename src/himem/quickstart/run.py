@@ -27,18 +27,18 @@ DEFAULT_TASKS = ("observe_and_pick_up", "put_back_block", "press_button", "pick_
 VARIANTS = ("himem", "no_memory", "no_stage2", "dense_history")
 DEFAULT_VARIANTS = ("himem", "no_memory")
 
-# The quickstart's compute budget per preset (30 min on 2 CPU cores for the default run), applied before the
-# user's overrides (which win). Measured with denormals flushed (see Pipeline.__init__), 2 cores:
-#   32 px frames: Stage I ~16 it/s (B=32), Stage II pretraining ~6 it/s (B=32), Stage III ~2 it/s teacher-forced and
-#   ~1-1.5 it/s after warmup (B=8 whole episodes, padded to the longest task, ~80 steps).
+# The quickstart's compute budget per preset (30 min on 2 CPU cores for the default run), applied before the user's
+# overrides (which win). Measured with denormals flushed (see Pipeline.__init__), 2 cores, 200 noisy demonstrations
+# per task: Stage I ~17 it/s (B=32), Stage II pretraining ~6 it/s (B=32), Stage III ~3.3 it/s teacher-forced and
+# ~2.4 it/s after warmup (himem; no_memory ~3.7 it/s), B=8 whole episodes in length-grouped, trimmed batches.
 # data.window=0 trains Stage III on whole episodes (the bank starts empty at every window start, so a window must
-# hold both the cue and the step that needs it: put_back_block spans ~75 steps).
+# hold both the cue and the step that needs it: put_back_block spans ~80 steps).
 PRESET_OVERRIDES: dict[str, list[str]] = {
     "cpu": [
         "data.image_size=32", "data.window=0",
         "train1.steps=300", "train1.batch_size=32",
         "skills.steps=300", "train2.steps=600", "train2.batch_size=32",
-        "train3.steps=800", "train3.batch_size=8", "memory.teacher_warmup_steps=300",
+        "train3.steps=1200", "train3.batch_size=8", "memory.teacher_warmup_steps=300",
     ],
 }
 
@@ -49,7 +49,7 @@ class QuickstartOptions:
     preset: str = "cpu"  # config preset for all stages
     tasks: tuple[str, ...] = DEFAULT_TASKS  # suite tasks (one shared multi-task store)
     variants: tuple[str, ...] = DEFAULT_VARIANTS  # stage-3 variants to train and evaluate
-    episodes: int = 60  # demonstrations per task
+    episodes: int = 200  # demonstrations per task (collected with execution noise: himem collect --noise)
     eval_episodes: int = 30  # closed-loop evaluation episodes per task and variant
     videos: int = 2  # mp4 rollouts per task and variant
     workers: int = 2  # worker processes for collection and evaluation
