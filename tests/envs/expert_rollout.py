@@ -33,7 +33,7 @@ def cue_blind_stretch(a, b):
     agree (actions ha + d and hb + d are the first that differ; None when they never do). The memory property
     is that observations ha + k and hb + k are identical for every k <= d, and d is at least the delay.
     """
-    (oa, aa, ia), (ob, ab, ib) = a, b
+    (_, aa, ia), (_, ab, ib) = a, b
     ha, hb = ia[-1]["cue_hidden_step"], ib[-1]["cue_hidden_step"]
     n = min(len(aa) - ha, len(ab) - hb)
     d = next((k for k in range(n) if not np.array_equal(aa[ha + k], ab[hb + k])), None)

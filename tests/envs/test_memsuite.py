@@ -36,7 +36,7 @@ def test_memory_property(task, mode):
     env = make_env(task, image_size=SIZE, delay=delay, delay_mode=mode)
     c0, c1 = env.task.test_cues
     a, b = run_expert(env, 3, c0), run_expert(env, 3, c1)
-    (oa, aa, ia), (ob, ab, ib) = a, b
+    (oa, _, ia), (ob, _, ib) = a, b
     assert ia[-1]["success"] and ib[-1]["success"]
     ha, hb, d = cue_blind_stretch(a, b)
     assert ha > 0 and hb > 0

@@ -211,12 +211,12 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
 
     ``sources`` / ``submodules_fn`` replace the Stage I/II sources and modules (tests).
     """
+    import torch
+
     from himem.data.normalize import load_or_compute_stats
     from himem.stages.stage1 import split_episodes
     from himem.train.loop import Trainer
     from himem.train.seed import seed_everything
-
-    import torch
 
     torch.set_flush_denormal(True)  # denormal floats make small CPU models 10-30x slower late in training
     run = Path(run)
