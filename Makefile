@@ -1,19 +1,33 @@
 # The two commands a newcomer needs: `make quickstart` (the main job) and `make test`.
-PY ?= python3
+# Both create ./.venv (from the python3 on PATH) on first use and install the pinned package there, so they also work
+# where the system python3 refuses pip installs (PEP 668: Debian 12, Ubuntu 24.04). PY=/path/to/python uses that
+# interpreter (and its environment) instead.
+VENV ?= .venv
+PY ?= $(VENV)/bin/python
 EXTRAS ?= sim,flow,serve
 TEST_EXTRAS ?= sim,flow,serve,qwen,text,dev
+# System packages (Debian/Ubuntu) for the venv and for offscreen MuJoCo rendering through EGL + Mesa on the CPU:
+# libegl1 pulls libegl-mesa0/libglvnd0; PyOpenGL also needs a GL library (libopengl0). Checked by hiding the libraries.
+APT_PACKAGES := make python3-venv libegl1 libgl1-mesa-dri libopengl0
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: install install-test quickstart test test-fast lint
+.PHONY: venv system-deps install install-test quickstart test test-fast lint
 
-install:
+venv:
+	@if [ "$(PY)" = "$(VENV)/bin/python" ] && [ ! -x "$(PY)" ]; then python3 -m venv $(VENV); fi
+
+system-deps:  # as root: apt-get install the system packages above
+	apt-get update -qq || true
+	DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(APT_PACKAGES)
+
+install: venv
 	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS)]"
 
 quickstart: install
-	himem quickstart --out runs/quickstart
+	$(PY) -m himem.cli.main quickstart --out runs/quickstart
 
-install-test:
+install-test: venv
 	$(PY) -m pip install -q -c constraints.txt -e ".[$(TEST_EXTRAS)]"
 
 test: install-test

@@ -19,3 +19,7 @@ class StaleCacheError(HimemError, RuntimeError):
 
 class MissingExtraError(HimemError, ImportError):
     """An optional dependency is not installed."""
+
+
+class SystemLibraryError(HimemError, RuntimeError):
+    """A system library is missing or broken (e.g. the EGL/OpenGL stack MuJoCo renders with)."""

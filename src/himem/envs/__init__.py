@@ -25,6 +25,31 @@ TASKS: dict[str, dict[str, Any]] = {
 MEMORY_TASKS = [n for n, t in TASKS.items() if t["memory"] in ("M1", "Mn")]
 
 
+RENDER_APT_PACKAGES = ("libegl1", "libgl1-mesa-dri", "libopengl0")  # Debian/Ubuntu; the Makefile's APT_PACKAGES too
+
+
+def import_mujoco():
+    """``import mujoco``, with one-line errors: the ``sim`` extra missing, or the offscreen GL stack not working.
+
+    With ``MUJOCO_GL=egl`` mujoco sets up EGL while it is imported; without the system GL libraries that fails deep in
+    PyOpenGL (e.g. ``ctypes.ArgumentError ... 'NoneType' object has no attribute 'glGetError'``).
+    """
+    from himem._optional import require
+    from himem.errors import MissingExtraError, SystemLibraryError
+
+    try:
+        return require("mujoco", "sim", "the built-in suite")
+    except MissingExtraError:
+        raise
+    except Exception as e:
+        gl = os.environ.get("MUJOCO_GL", "")
+        raise SystemLibraryError(
+            f"MuJoCo could not set up offscreen rendering with MUJOCO_GL={gl!r} ({type(e).__name__}: {e}); install the "
+            f"system libraries (Debian/Ubuntu: `sudo apt-get install {' '.join(RENDER_APT_PACKAGES)}`, or `sudo make "
+            "system-deps`), or use MUJOCO_GL=osmesa with libosmesa6"
+        ) from None
+
+
 def make_env(
     task: str,
     image_size: int = 64,
@@ -36,7 +61,7 @@ def make_env(
     """A ``MemSuiteEnv`` for ``task``; kwargs: obs_steps, instruction_split, max_steps, max_step, perturb."""
     from himem._optional import require
 
-    require("mujoco", "sim", "the built-in suite")
+    import_mujoco()
     require("gymnasium", "sim", "the built-in suite")
     from himem.envs.memsuite.core import MemSuiteEnv
 

@@ -29,12 +29,14 @@ from types import SimpleNamespace
 from typing import Any
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 
+from himem.envs import import_mujoco
 from himem.envs import perturb as PT
 from himem.envs.memsuite import scene as S
 from himem.errors import ConfigError
+
+mujoco = import_mujoco()  # one-line error when the GL stack for offscreen rendering is missing
 
 QUANTUM = 1e-4  # positions live on a 0.1 mm grid
 WORKSPACE_LO = np.array([-0.34, -0.26, 0.005])
