@@ -85,10 +85,7 @@ class ActionDecoder(nn.Module):
         the valid positions with weight ``memory.chunk_discount ** k`` at chunk position k (1: a plain mean).
         """
         per = (out.actions - target).pow(2).mean(-1) if self.cfg.decoder == "deterministic" else self.nll(out, target)  # (B, T, K)
-        gamma = getattr(self.cfg, "chunk_discount", 1.0)
-        if gamma == 1.0:
-            return masked_mean(per, mask)
-        w = gamma ** torch.arange(per.shape[-1], device=per.device, dtype=per.dtype)  # (K,) position weights
+        w = self.cfg.chunk_discount ** torch.arange(per.shape[-1], device=per.device, dtype=per.dtype)  # (K,) position weights
         m = mask.to(per.dtype) * w
         return (per * m).sum() / m.sum().clamp(min=1e-8)
 

@@ -69,7 +69,8 @@ def file_hash(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def _require_store(cfg: HiMemConfig) -> EpisodeStore:
+def require_store(cfg: HiMemConfig) -> EpisodeStore:
+    """The episode store of cfg.data.store (every stage starts here)."""
     if not cfg.data.store:
         raise DataError("data.store is empty; pass --store DIR (or data.store=DIR) pointing at an episode store")
     return EpisodeStore(cfg.data.store)
@@ -106,7 +107,7 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     from himem.train.seed import seed_everything
 
     run = Path(run)
-    store = _require_store(cfg)
+    store = require_store(cfg)
     flow_src = check_flow(cfg, run, store)  # refuses a stale or missing cache
     seed_everything(cfg.seed)
     stats = load_or_compute_stats(store)
@@ -197,7 +198,7 @@ def extract_latents(cfg: HiMemConfig, run: str | os.PathLike, batch_size: int = 
     from himem.train.checkpoint import save_safetensors
 
     run = Path(run)
-    store = _require_store(cfg)
+    store = require_store(cfg)
     model, cfg_dict, ckpt = load_tokenizer(run / "stage1")
     tdata = from_dict(DataConfig, cfg_dict["data"], "data")
     tflow = from_dict(FlowConfig, cfg_dict["flow"], "flow")

@@ -37,7 +37,7 @@ from himem import constants as C
 from himem.data.store import EpisodeStore, atomic_write_text
 from himem.errors import DataError, StaleCacheError
 from himem.models import skills as S
-from himem.stages.stage1 import file_hash  # one hash helper for checkpoint/manifest keys
+from himem.stages.stage1 import file_hash, require_store  # shared with Stage I
 
 SKILLS_FORMAT = "himem-skills"
 SKILLS_VERSION = 1
@@ -146,12 +146,14 @@ def write_skills(root: Path, labels: dict[int, dict[str, Tensor]], manifest: dic
     atomic_write_text(mpath, json.dumps(manifest, indent=2))
 
 
-class _KeyView:
-    def __init__(self, src: SkillLabelSource, key: str):
-        self.src, self.key = src, key
+class KeyView:
+    """One key of a multi-key label source (anything with ``read_key(key, ep, start, stop)``), as a PerStepSource."""
+
+    def __init__(self, labels, key: str):
+        self.labels, self.key = labels, key
 
     def read(self, episode_index: int, start: int, stop: int) -> np.ndarray:
-        return self.src.read_key(self.key, episode_index, start, stop)
+        return np.asarray(self.labels.read_key(self.key, episode_index, start, stop))
 
 
 class SkillLabelSource:
@@ -208,7 +210,7 @@ class SkillLabelSource:
         return d[name][max(0, start) : max(0, stop)].astype(np.float32)
 
     def sources(self) -> dict:
-        return {C.BOUNDARY: _KeyView(self, C.BOUNDARY), C.LATENT_H: _KeyView(self, C.LATENT_H)}
+        return {k: KeyView(self, k) for k in (C.BOUNDARY, C.LATENT_H)}
 
 
 # ---- (c) latent policy ---------------------------------------------------------------------------------
@@ -304,12 +306,6 @@ def policy_dataset(cfg, store: EpisodeStore, stats: dict, episodes: list[int], l
 
 
 # ---- the stage ---------------------------------------------------------------------------------------
-def _require_store(cfg) -> EpisodeStore:
-    if not cfg.data.store:
-        raise DataError("data.store is empty: pass data.store=PATH (a store made by `himem collect`)")
-    return EpisodeStore(cfg.data.store)
-
-
 def build_discovery(cfg, run: Path, store: EpisodeStore, latents, episodes: list[int]):
     """(SkillDiscovery model, DiscoveryDataset) with the motion loss wired when enabled."""
     mean, std = latent_stats(latents, episodes)
@@ -362,7 +358,7 @@ def discover(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     from himem.train.seed import seed_everything
 
     run = Path(run)
-    store = _require_store(cfg)
+    store = require_store(cfg)
     latents = _open_latents(cfg, run, store)
     seed_everything(cfg.seed)
     episodes = list(store.episode_indices())
@@ -402,7 +398,7 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     from himem.train.seed import seed_everything
 
     run = Path(run)
-    store = _require_store(cfg)
+    store = require_store(cfg)
     latents = _open_latents(cfg, run, store)
     labels = SkillLabelSource(run / "skills", in_memory=cfg.data.in_memory)
     labels.check(store)

@@ -36,22 +36,14 @@ def stage_dir(cfg: HiMemConfig, run: str | os.PathLike) -> Path:
     return Path(run) / ("stage3" if cfg.memory.enabled else "stage3_no_memory")
 
 
-class _KeyView:
-    """One key of a multi-key label source, as a PerStepSource."""
-
-    def __init__(self, labels, key: str):
-        self.labels, self.key = labels, key
-
-    def read(self, episode_index: int, start: int, stop: int) -> np.ndarray:
-        return np.asarray(self.labels.read_key(self.key, episode_index, start, stop))
-
-
 def skill_sources(labels) -> dict:
     """{C.BOUNDARY: ..., C.LATENT_H: ...} PerStepSources from Stage II's SkillLabelSource."""
     if hasattr(labels, "sources"):
         return dict(labels.sources())
     if hasattr(labels, "read_key"):
-        return {k: _KeyView(labels, k) for k in (C.BOUNDARY, C.LATENT_H)}
+        from himem.stages.stage2 import KeyView
+
+        return {k: KeyView(labels, k) for k in (C.BOUNDARY, C.LATENT_H)}
     raise DataError(f"{type(labels).__name__}: expected a SkillLabelSource with sources() or read_key(key, ep, start, stop)")
 
 
@@ -214,15 +206,13 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     import torch
 
     from himem.data.normalize import load_or_compute_stats
-    from himem.stages.stage1 import split_episodes
+    from himem.stages.stage1 import require_store, split_episodes
     from himem.train.loop import Trainer
     from himem.train.seed import seed_everything
 
     torch.set_flush_denormal(True)  # denormal floats make small CPU models 10-30x slower late in training
     run = Path(run)
-    if not cfg.data.store:
-        raise DataError("data.store is empty; pass --store DIR (or data.store=DIR) pointing at an episode store")
-    store = EpisodeStore(cfg.data.store)
+    store = require_store(cfg)
     seed_everything(cfg.seed)
     stats = load_or_compute_stats(store)
     train_eps, val_eps = split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed)
