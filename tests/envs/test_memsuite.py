@@ -129,6 +129,25 @@ def test_too_many_presses_fail():
     assert info["failure"] and "more than 2" in info["failure_reason"]
 
 
+def test_put_back_block_button_latches_when_pressed():
+    """The stage is visible (the button stays lit once pressed); the start spot is the only thing to remember."""
+    from himem.envs.memsuite.scene import BUTTON_LATCHED
+
+    env = make_env("put_back_block", image_size=SIZE, delay=2)
+    obs, _ = env.reset(seed=1)
+    ex = make_expert(env)
+    ex.reset(1)
+    lit = []
+    for _ in range(env.max_steps):
+        obs, _, term, trunc, info = env.step(ex.select_action(obs))
+        lit.append(tuple(env.world.rgba["button"]) == BUTTON_LATCHED)
+        if term or trunc:
+            break
+    assert info["success"]
+    k = lit.index(True)  # the press
+    assert not any(lit[:k]) and all(lit[k:])  # unlit before, lit from the press to the end
+
+
 def test_swap_needs_memory_middle_state_is_shared():
     """Both cue variants of swap_blocks pass through the same middle state (A on p, B on q)."""
     env = make_env("swap_blocks", image_size=SIZE, render=False, delay=2)

@@ -171,8 +171,8 @@ def test_missing_source_is_a_clear_error():
         m(b)
 
 
-@pytest.mark.parametrize("obs_tokens", [False, True])
-def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_tokens):
+@pytest.mark.parametrize(("obs_tokens", "spatial_read"), [(False, 0), (True, 0), (False, 2)])
+def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_tokens, spatial_read):
     pytest.importorskip("himem.models.encoder")
     pytest.importorskip("himem.models.planner")
     pytest.importorskip("himem.models.executor")
@@ -180,11 +180,13 @@ def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_to
 
     from himem.models.himem_wam import HiMemWAM, ModelSpec
 
-    cfg = tiny_cfg(max_tokens=3)
+    cfg = tiny_cfg(max_tokens=3, spatial_read=spatial_read)
     cfg.policy = dataclasses.replace(cfg.policy, planner_obs_tokens=obs_tokens)
     spec = ModelSpec(proprio_dim=3, action_dim=2, latent_dim=cfg.tokenizer.latent_dim, skill_dim=cfg.skills.skill_dim)
     torch.manual_seed(0)
     m = visible_memory(HiMemWAM(cfg, spec)).eval()  # default_submodules: the real encoder / planner / executor
+    if spatial_read:  # the readout starts at zero (x~ unchanged); make it matter for the equivalence checks
+        torch.nn.init.normal_(m.spatial_read.out.weight, std=0.5)
     b = make_batch(cfg, B=2, L=20, valid=[20, 13], boundary_every=2)
     with torch.no_grad():
         for teacher in (True, False):
@@ -200,3 +202,5 @@ def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_to
     loss, _ = m.train()(b)
     loss.backward()
     assert torch.isfinite(loss) and m.encoder.vision is not None
+    if spatial_read:  # c^m reaches the memory-conditioned spatial queries, and the loss reaches them
+        assert m.spatial_read.query.query.weight.grad.abs().sum() > 0

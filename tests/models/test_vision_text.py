@@ -73,7 +73,7 @@ def test_hash_text_encoder_trains():
     torch.manual_seed(0)
     enc = TextEncoder(out_dim=4, kind="hash", buckets=64)
     out = enc(["open the drawer", "close the drawer"])
-    out.sum().backward()
+    (out * torch.arange(4.0)).sum().backward()  # not out.sum(): a LayerNorm'd row always sums to its bias
     assert enc.bag.weight.grad.abs().sum() > 0
 
 

@@ -26,6 +26,9 @@ class MemoryConfig:
     fixed_point_iters: int = 16  # after warmup: max no-grad Jacobi passes that resolve the write flags/tokens
     fixed_point_tol: float = 1e-6  # stop the passes when no write flag changed and max |delta gamma| <= tol
     grad_unroll: int = 2  # after warmup: passes run with grad on top of the fixed point (>= 2 lets Gamma_psi learn)
+    spatial_read: int = 0  # Q memory-conditioned queries over the current frame's spatial map (policy.spatial_stage); their
+    #                        readout joins x~ under the read gate: x~ = x + alpha^r (W_m c^m + S(map, c^m)). 0 = off (the
+    #                        paper's read). Lets a remembered cue be matched against what is visible (models/memory.py)
     # ---- action decoder D_act(Z^l, x~) -------------------------------------------------------------------------
     decoder: str = "deterministic"  # "deterministic" (L2 loss) or "gmm" (Gaussian-mixture NLL, stochastic policy)
     decoder_hidden: int = 128  # hidden width of the decoder MLP
@@ -66,6 +69,7 @@ class MemoryConfig:
         check(self.fixed_point_iters >= 0, "memory.fixed_point_iters", f"expected >= 0, got {self.fixed_point_iters}")
         check(self.fixed_point_tol >= 0, "memory.fixed_point_tol", f"expected >= 0, got {self.fixed_point_tol}")
         check(self.grad_unroll >= 1, "memory.grad_unroll", f"expected >= 1, got {self.grad_unroll}")
+        check(self.spatial_read >= 0, "memory.spatial_read", f"expected >= 0 (0 = off), got {self.spatial_read}")
         check(self.decoder in ("deterministic", "gmm"), "memory.decoder",
               f"expected 'deterministic' or 'gmm', got {self.decoder!r}")
         check(self.decoder_hidden >= 1, "memory.decoder_hidden", f"expected >= 1, got {self.decoder_hidden}")

@@ -13,6 +13,8 @@ class PolicyConfig:
     hidden_dim: int = 128  # D: width of x_t = E_theta(o_t, p_t, l) (and of c^m_t)
     image_widths: list[int] = field(default_factory=lambda: [32, 64, 64, 64])  # ConvEncoder stride-2 stage widths (per view, shared weights)
     text_kind: Literal["hash", "minilm"] = "hash"  # instruction encoder: hashed n-gram bag, or frozen MiniLM + projection (extra `text`)
+    spatial_queries: int = 0  # Q instruction-conditioned queries attending over each view's feature map (0 = off; see models/encoder.py)
+    spatial_stage: int = -2  # which ConvEncoder stage's map the spatial queries attend over (Python index into image_widths)
     planner: Literal["small", "qwen"] = "small"  # planner backbone: small transformer (CPU) or Qwen3-VL (extra `qwen`)
     planner_layers: int = 2  # small planner: transformer layers over the per-step tokens
     planner_heads: int = 4  # small planner: attention heads (must divide hidden_dim)
@@ -39,6 +41,10 @@ class PolicyConfig:
         check(len(self.image_widths) >= 1 and all(c >= 1 for c in self.image_widths), f"{w}.image_widths",
               f"expected a non-empty list of positive widths, got {list(self.image_widths)}")
         check(self.text_kind in ("hash", "minilm"), f"{w}.text_kind", f"expected 'hash' or 'minilm', got {self.text_kind!r}")
+        check(self.spatial_queries >= 0, f"{w}.spatial_queries", f"expected >= 0 (0 = off), got {self.spatial_queries}")
+        n = len(self.image_widths)
+        check(-n <= self.spatial_stage < n, f"{w}.spatial_stage",
+              f"expected an index into image_widths (length {n}): {-n}..{n - 1}, got {self.spatial_stage}")
         check(self.planner in ("small", "qwen"), f"{w}.planner", f"expected 'small' or 'qwen', got {self.planner!r}")
         check(self.planner_layers >= 1, f"{w}.planner_layers", f"expected >= 1, got {self.planner_layers}")
         check(self.planner_heads >= 1 and self.hidden_dim % self.planner_heads == 0, f"{w}.planner_heads",
@@ -62,8 +68,9 @@ class PolicyConfig:
 
 
 PRESETS = {
-    "tiny": PolicyConfig(hidden_dim=32, image_widths=[8, 16], planner_layers=1, planner_heads=2, executor_hidden=32, executor_layers=1),
-    "cpu": PolicyConfig(hidden_dim=128, image_widths=[32, 64, 64, 64], planner_layers=2, planner_heads=4, executor_hidden=256),
+    "tiny": PolicyConfig(hidden_dim=32, image_widths=[8, 16], spatial_queries=1, planner_layers=1, planner_heads=2, executor_hidden=32, executor_layers=1),
+    # cpu: 2 spatial queries over the stage-3 map (4 x 4 at 32 px): where the named object is (models/encoder.py)
+    "cpu": PolicyConfig(hidden_dim=128, image_widths=[32, 64, 64, 64], spatial_queries=2, planner_layers=2, planner_heads=4, executor_hidden=256),
     # paper: qwen_path must be set on the command line (policy.qwen_path=DIR); __post_init__ runs on the preset, so the
     # preset keeps a placeholder that names what belongs there.
     "paper": PolicyConfig(hidden_dim=512, image_widths=[64, 128, 256, 256], planner="qwen", qwen_path="models/Qwen3-VL-4B-Instruct",

@@ -4,10 +4,23 @@ Per step, no mixing over time: every view goes through one ConvEncoder (shared w
 learned view embedding e_v; proprioception through a small MLP; the instruction through the
 TextEncoder (once per sequence, broadcast over T). The tokens [view_1..view_V, proprio, instruction]
 are fused by a linear layer on their concatenation into x_t (B, T, D). ``return_tokens=True`` also
-gives the tokens (B, T, V+2, D), which the small planner may attend to (policy.planner_obs_tokens).
+gives the tokens (B, T, N, D), which the small planner may attend to (policy.planner_obs_tokens).
+
+With ``policy.spatial_queries = Q > 0`` every view also gets a *spatial token*: Q queries, each a
+linear function of the instruction embedding plus a learned offset, attend over the positions of an
+intermediate feature map of that view (``policy.spatial_stage``); each query returns the attended
+feature and the soft-argmax (x, y) of its attention, and a linear layer maps the Q readouts to one
+token. The tokens are then [view_1..view_V, spatial_1..spatial_V, proprio, instruction] (N = 2V + 2).
+This is the small encoder's way to answer "where is the thing the instruction names": a flattened map
+has to learn every (colour, position) conjunction before the fusion MLP can look one up, while a
+query that matches the named colour at every position finds it directly (grounding probe, with the
+text LayerNorm in both: held-out accuracy 0.92 with the query vs 0.89 without after 40 epochs; with
+only the colour word kept, 0.91 vs 0.62 after 20 epochs; docs/stage3.md). The paper's VLM planner does this with its own image-text attention.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
@@ -15,6 +28,39 @@ from torch import Tensor, nn
 from himem.errors import DataError
 from himem.models.text import TextEncoder
 from himem.models.vision import ConvEncoder
+
+
+@dataclass
+class EncoderOutput:
+    x: Tensor  # (B, T, D) fused state x_t
+    tokens: Tensor  # (B, T, N, D) the tokens fused into x_t
+    spatial_map: Tensor  # (B, T, V, C, h, w) the policy.spatial_stage feature map of every view
+
+
+class SpatialQuery(nn.Module):
+    """fmap (N, C, h, w), cond (N, D) -> token (N, D) [, attention (N, Q, h*w)]."""
+
+    def __init__(self, channels: int, dim: int, queries: int):
+        super().__init__()
+        self.queries, self.dim = queries, dim
+        self.key = nn.Conv2d(channels, dim, 1)  # per-position key
+        self.query = nn.Linear(dim, queries * dim)  # instruction-dependent part of each query
+        self.offset = nn.Parameter(torch.zeros(queries, dim))  # instruction-free part (finds what is never named)
+        nn.init.normal_(self.offset, std=0.02)
+        self.out = nn.Sequential(nn.Linear(queries * (channels + 2), dim), nn.LayerNorm(dim))
+
+    def forward(self, fmap: Tensor, cond: Tensor, return_attention: bool = False):
+        N, C, h, w = fmap.shape
+        k = self.key(fmap).flatten(2)  # (N, D, h*w)
+        q = self.query(cond).reshape(N, self.queries, self.dim) + self.offset  # (N, Q, D)
+        att = torch.einsum("nqd,ndp->nqp", q, k).mul(self.dim**-0.5).softmax(-1)  # (N, Q, h*w)
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=fmap.device), torch.linspace(-1, 1, w, device=fmap.device),
+                                indexing="ij")
+        grid = torch.stack([xs.flatten(), ys.flatten()], -1).to(fmap.dtype)  # (h*w, 2)
+        feat = torch.einsum("nqp,ncp->nqc", att, fmap.flatten(2))  # (N, Q, C) attended feature
+        xy = att @ grid  # (N, Q, 2) soft-argmax position in [-1, 1]
+        tok = self.out(torch.cat([feat, xy], -1).flatten(1))  # (N, D)
+        return (tok, att) if return_attention else tok
 
 
 class ObservationEncoder(nn.Module):
@@ -27,14 +73,22 @@ class ObservationEncoder(nn.Module):
         nn.init.normal_(self.view_emb, std=0.02)
         self.proprio = nn.Sequential(nn.Linear(proprio_dim, d), nn.SiLU(), nn.Linear(d, d), nn.LayerNorm(d))
         self.text = TextEncoder(d, kind=policy_cfg.text_kind)
-        self.fuse = nn.Sequential(nn.Linear((cameras + 2) * d, d), nn.SiLU(), nn.Linear(d, d), nn.LayerNorm(d))
+        self.spatial_stage = int(policy_cfg.spatial_stage)
+        self.spatial = (SpatialQuery(self.vision.stage_channels(self.spatial_stage), d, policy_cfg.spatial_queries)
+                        if policy_cfg.spatial_queries > 0 else None)
+        self.fuse = nn.Sequential(nn.Linear(self.num_tokens * d, d), nn.SiLU(), nn.Linear(d, d), nn.LayerNorm(d))
 
     @property
     def num_tokens(self) -> int:
-        return self.cameras + 2
+        return (2 if self.spatial is not None else 1) * self.cameras + 2
 
     def forward(self, images: Tensor, proprio: Tensor, instructions: list[str], return_tokens: bool = False):
-        """images (B, T, V, 3, H, W) in [0, 1], proprio (B, T, P), instructions len B -> x (B, T, D) [, tokens (B, T, V+2, D)]."""
+        """images (B, T, V, 3, H, W) in [0, 1], proprio (B, T, P), instructions len B -> x (B, T, D) [, tokens (B, T, N, D)]."""
+        out = self.encode(images, proprio, instructions)
+        return (out.x, out.tokens) if return_tokens else out.x
+
+    def encode(self, images: Tensor, proprio: Tensor, instructions: list[str]) -> EncoderOutput:
+        """Everything the encoder computes: x (B, T, D), tokens (B, T, N, D), the spatial-stage map (B, T, V, C, h, w)."""
         if images.ndim != 6 or images.shape[2] != self.cameras:
             raise DataError(f"ObservationEncoder: images must be (B, T, V={self.cameras}, 3, H, W), got {tuple(images.shape)}; "
                             "data.cameras must list the views the policy was built with")
@@ -43,9 +97,15 @@ class ObservationEncoder(nn.Module):
             raise DataError(f"ObservationEncoder: proprio must be (B={B}, T={T}, P={self.proprio_dim}), got {tuple(proprio.shape)}")
         if len(instructions) != B:
             raise DataError(f"ObservationEncoder: expected {B} instructions (one per sequence), got {len(instructions)}")
-        v = self.vision(images.flatten(0, 2)).reshape(B, T, self.cameras, self.dim) + self.view_emb  # (B, T, V, D)
+        lang = self.text(list(instructions))  # (B, D)
+        l = lang[:, None, None].expand(B, T, 1, self.dim)  # (B, T, 1, D)
+        v, fmap = self.vision.forward_with_map(images.flatten(0, 2), self.spatial_stage)  # (B*T*V, D), (B*T*V, C, h, w)
+        parts = []
+        if self.spatial is not None:
+            cond = lang[:, None].expand(B, T * self.cameras, self.dim).reshape(-1, self.dim)  # (B*T*V, D)
+            parts = [self.spatial(fmap, cond).reshape(B, T, self.cameras, self.dim) + self.view_emb]  # (B, T, V, D)
+        v = v.reshape(B, T, self.cameras, self.dim) + self.view_emb  # (B, T, V, D)
         p = self.proprio(proprio.float())[:, :, None]  # (B, T, 1, D)
-        l = self.text(list(instructions))[:, None, None].expand(B, T, 1, self.dim)  # (B, T, 1, D)
-        tokens = torch.cat([v, p, l], dim=2)  # (B, T, V+2, D)
+        tokens = torch.cat([v, *parts, p, l], dim=2)  # (B, T, N, D)
         x = self.fuse(tokens.flatten(2))  # (B, T, D)
-        return (x, tokens) if return_tokens else x
+        return EncoderOutput(x=x, tokens=tokens, spatial_map=fmap.reshape(B, T, self.cameras, *fmap.shape[1:]))

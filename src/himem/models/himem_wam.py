@@ -47,10 +47,11 @@ from himem import constants as C
 from himem.data.sampler import chunk_targets
 from himem.errors import DataError
 from himem.models.action_decoder import ActionDecoder, ActionOutput, masked_mean
-from himem.models.memory import GatedMemory, MemoryState, gate_loss, masked_mean_pool
+from himem.models.memory import GatedMemory, MemorySpatialRead, MemoryState, gate_loss, masked_mean_pool
 
 OBS_FEATURES = "observation.features"  # (B, T, D) cached encoder output x_t (frozen encoder; see stage3.FeatureSource)
-OBS_FEATURE_TOKENS = "observation.feature_tokens"  # (B, T, V+2, D) cached encoder tokens (planner_obs_tokens)
+OBS_FEATURE_TOKENS = "observation.feature_tokens"  # (B, T, N, D) cached encoder tokens (planner_obs_tokens)
+OBS_SPATIAL_MAP = "observation.spatial_map"  # (B, T, V, C, h, w) encoder feature map read by memory.spatial_read
 
 
 @dataclass
@@ -120,6 +121,10 @@ class HiMemWAM(nn.Module):
         subs = submodules if submodules is not None else default_submodules(cfg, spec)
         self.encoder, self.planner, self.executor = subs["encoder"], subs["planner"], subs["executor"]
         self.memory = GatedMemory(cfg.memory, d, spec.skill_dim, spec.latent_dim) if cfg.memory.enabled else None
+        self.spatial_read = None
+        if cfg.memory.enabled and cfg.memory.spatial_read > 0:
+            ch = self.encoder.vision.stage_channels(cfg.policy.spatial_stage)
+            self.spatial_read = MemorySpatialRead(ch, d, cfg.memory.spatial_read, len(cfg.data.cameras))
         self.action_decoder = ActionDecoder(cfg.memory, spec.latent_dim, d, spec.action_dim, cfg.data.chunk)
         self.register_buffer("model_spec", spec.as_tensor())  # persisted: rebuild without the store
         if cfg.memory.freeze_encoder:
@@ -144,6 +149,9 @@ class HiMemWAM(nn.Module):
     def _heads(self, x: Tensor, x_tilde: Tensor, c_m: Tensor, alpha_r: Tensor, obs: dict | None,
                bank_size: Tensor) -> PassOutput:
         """Planner, executor, decoder and write gate on memory-adapted states (B, T, D)."""
+        if self.spatial_read is not None:  # x~ = x + alpha^r (W_m c^m + S(map, c^m))
+            fmap = _require(obs, OBS_SPATIAL_MAP, "the encoder's spatial map for memory.spatial_read")
+            x_tilde = x_tilde + alpha_r.unsqueeze(-1) * self.spatial_read(fmap, c_m)
         plan = self.planner(x_tilde, c_m, obs)
         z_h, b_logit = plan.z_h, plan.b_logit  # (B, T, D_h), (B, T)
         z_l = self.executor(x_tilde, z_h)  # (B, T, K, D_l)
@@ -216,6 +224,9 @@ class HiMemWAM(nn.Module):
                 from himem.models.planner import OBS_TOKENS
 
                 obs[OBS_TOKENS] = _require(obs, OBS_FEATURE_TOKENS, "cached encoder tokens for planner_obs_tokens")
+            if self.spatial_read is not None and OBS_SPATIAL_MAP not in obs:
+                raise DataError("memory.spatial_read reads the encoder's feature maps, which cached features do not keep: "
+                                "set memory.cache_features=false (or memory.spatial_read=0)")
             return obs[OBS_FEATURES]
         if self.mcfg.freeze_encoder:
             with torch.no_grad():
@@ -223,12 +234,16 @@ class HiMemWAM(nn.Module):
         return self._encode(obs)
 
     def _encode(self, obs: dict) -> Tensor:
-        if getattr(self.cfg.policy, "planner_obs_tokens", False):
+        want_tokens = getattr(self.cfg.policy, "planner_obs_tokens", False)
+        if want_tokens or self.spatial_read is not None:
             from himem.models.planner import OBS_TOKENS
 
-            x, tokens = self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), return_tokens=True)
-            obs[OBS_TOKENS] = tokens  # (B, T, V+2, D)
-            return x
+            enc = self.encoder.encode(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]))
+            if want_tokens:
+                obs[OBS_TOKENS] = enc.tokens  # (B, T, N, D)
+            if self.spatial_read is not None:
+                obs[OBS_SPATIAL_MAP] = enc.spatial_map  # (B, T, V, C, h, w)
+            return enc.x
         return self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]))  # (B, T, D)
 
     # ---- parallel training pass ---------------------------------------------------------------------------------

@@ -299,3 +299,33 @@ def gate_loss(write_logit: Tensor, alpha_r: Tensor, boundary: Tensor, bce_mask: 
     l1_w = (alpha_w.abs() * sm).sum() / sm.sum().clamp(min=1.0)
     loss = bce + lambda_r * l1_r + lambda_w * l1_w
     return loss, {"gate/bce": bce.detach(), "gate/l1_read": l1_r.detach(), "gate/l1_write": l1_w.detach()}
+
+
+class MemorySpatialRead(nn.Module):
+    """S(map, c^m): memory-conditioned queries over the current frame -> (B, T, D), added to x~ under the read gate.
+
+    map (B, T, V, C, h, w) is the encoder's spatial-stage feature map of every view (policy.spatial_stage); each
+    of Q queries is a linear function of c^m_t plus a learned offset (``himem.models.encoder.SpatialQuery``), so a
+    remembered cue (a colour seen before it was hidden) can be matched against what is visible now, position by
+    position, instead of through the fused x_t. The output layer starts at zero: at the start of Stage III x~ is
+    exactly what it would be without it, as with W_m.
+    """
+
+    def __init__(self, channels: int, state_dim: int, queries: int, cameras: int):
+        super().__init__()
+        from himem.models.encoder import SpatialQuery
+
+        self.d, self.cameras = state_dim, cameras
+        self.query = SpatialQuery(channels, state_dim, queries)
+        self.out = nn.Linear(cameras * state_dim, state_dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, fmap: Tensor, c_m: Tensor) -> Tensor:
+        B, T, V = fmap.shape[:3]
+        if V != self.cameras or c_m.shape[:2] != (B, T):
+            raise DataError(f"MemorySpatialRead: expected map (B, T, V={self.cameras}, C, h, w) and c^m (B, T, D) with the "
+                            f"same B, T; got {tuple(fmap.shape)} and {tuple(c_m.shape)}")
+        cond = c_m[:, :, None].expand(B, T, V, self.d).reshape(-1, self.d)  # (B*T*V, D)
+        tok = self.query(fmap.flatten(0, 2), cond).reshape(B, T, V * self.d)  # (B, T, V*D)
+        return self.out(tok)  # (B, T, D)

@@ -76,6 +76,27 @@ class ConvEncoder(nn.Module):
         self._check(x)
         return self.stages(x)
 
+    def stage_channels(self, stage: int) -> int:
+        """Channels of the map after stage ``stage`` (Python index into ``widths``)."""
+        return self.stages[stage].down[0].out_channels
+
+    def stage_size(self, stage: int) -> int:
+        """Side of the map after stage ``stage`` (Python index into ``widths``)."""
+        return self.image_size // 2 ** (range(len(self.stages))[stage] + 1)
+
+    def forward_with_map(self, x: torch.Tensor, stage: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, in_ch, S, S) -> (N, out_dim) and the map after stage ``stage``: (N, widths[stage], S', S')."""
+        if self.proj is None:
+            raise ConfigError("ConvEncoder was built with out_dim=0 (feature map only); call feature_map(x)")
+        self._check(x)
+        keep = range(len(self.stages))[stage]
+        mid = None
+        for i, st in enumerate(self.stages):
+            x = st(x)
+            if i == keep:
+                mid = x
+        return self.proj(x), mid
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.proj is None:
             raise ConfigError("ConvEncoder was built with out_dim=0 (feature map only); call feature_map(x)")

@@ -34,6 +34,7 @@ COLORS: dict[str, tuple[float, float, float, float]] = {
 }
 GREY = (0.6, 0.6, 0.6, 1)
 LAMP_OFF = (0.25, 0.25, 0.25, 1)
+BUTTON_LATCHED = (0.2, 0.85, 0.9, 1)  # a latching button once pressed (put_back_block)
 LAMP = {"hold": (0.95, 0.1, 0.1, 1), "go": (0.1, 0.9, 0.2, 1), "home": (0.95, 0.8, 0.1, 1), "distract": (0.15, 0.35, 1.0, 1)}
 FEEDBACK = {"correct": (0.1, 0.9, 0.2, 1), "wrong": (0.9, 0.1, 0.8, 1)}
 

@@ -149,6 +149,9 @@ class PutBackBlock(Task):
     memory = "M1"
     description = "move a block from one of 3 identical spots to the mat, press the button, then put it back on its own spot"
     n_cues = 3  # which spot the block starts on
+    # The button latches: it stays lit (BUTTON_LATCHED) once pressed. Without that, "holding the block just above a
+    # spot" looked the same at the first pick (next: lift) and at the final place (next: release), so the task also
+    # asked a memory-less policy to remember *how far it had got*, not only the one fact M(1) names (the start spot).
     base_steps = 110
     templates = (
         "move the {color} block to the mat, press the button, then put it back where it was",
@@ -201,6 +204,7 @@ class PutBackBlock(Task):
             w.fail("pressed the button before the lamp turned green")
         elif w.s.stage == 1:
             w.s.stage = 2
+            w.rgba["button"] = S.BUTTON_LATCHED
 
 
 class SwapBlocks(Task):
