@@ -2,8 +2,8 @@
 
 Every motion primitive is a speed-limited feedback controller: from offset ``d`` to its target it moves
 ``d / ceil(|d| / SPEED)`` (equal steps of at most 5 cm that land exactly), and ends once within a tolerance (``COARSE_TOL``
-for a waypoint such as the hover point above a block, ``FINE_TOL`` where precision matters: the descent
-to a grasp, a release, a press, the return home). So the action depends only on where the gripper is
+for a waypoint such as the hover point above a block, ``GRIP_TOL`` for the descent to a grasp or a release,
+``FINE_TOL`` where precision matters more: a press, the return home). So the action depends only on where the gripper is
 relative to its target, never on how long the primitive has run, and the expert recovers from wherever a
 disturbance leaves it (``himem collect --noise`` relies on this, see ``himem.cli.collect.record_episode``).
 Two episodes that differ only in the cue act identically up to the first action that uses the cue. The
@@ -32,6 +32,9 @@ TRANSIT, VERT = 20, 8  # step caps of a transit / a vertical move (undisturbed, 
 SPEED = 0.05  # m per step of a move primitive
 FINE_TOL = 0.005  # a move that must end precisely (descend to grasp, release, press, home): done within 5 mm
 COARSE_TOL = 0.015  # a move to a waypoint (hover above a target, lift, retreat): done within 1.5 cm
+GRIP_TOL = 0.01  # the descent before a grasp or a release: done within 1 cm (the world grasps within 2.2 cm and counts a
+#                  block on a spot within 2 cm). At 5 mm a learned policy that hovered 5-10 mm off never saw the gripper
+#                  switch there and kept it closed until the time ran out (put_back_block, 32 px frames)
 
 
 class ScriptedExpert:
@@ -121,7 +124,7 @@ class ScriptedExpert:
         z = z if grasp_z is None else grasp_z
         self.phase("reach")
         yield from self.move(arm, (x, y, HOVER), TRANSIT, close=False, tol=COARSE_TOL)
-        yield from self.move(arm, (x, y, z), VERT, close=False)
+        yield from self.move(arm, (x, y, z), VERT, close=False, tol=GRIP_TOL)
         self.phase("grasp")
         yield from self.grip(arm, True, 2)
         self.phase("lift")
@@ -130,9 +133,9 @@ class ScriptedExpert:
     def place(self, arm: int, xy, z: float):
         self.phase("carry")
         yield from self.move(arm, (xy[0], xy[1], HOVER), TRANSIT, close=True, tol=COARSE_TOL)
-        yield from self.move(arm, (xy[0], xy[1], z), VERT, close=True)
+        yield from self.move(arm, (xy[0], xy[1], z), VERT, close=True, tol=GRIP_TOL)
         self.phase("release")
-        yield from self.grip(arm, False, 1)
+        yield from self.grip(arm, False, 2)
         yield from self.wait()  # e.g. feedback after a trial, then the delay (a home request is not waited for here)
         self.phase("retreat")
         yield from self.move(arm, (xy[0], xy[1], HOVER), VERT, close=False, tol=COARSE_TOL)
