@@ -45,3 +45,12 @@ def test_collect_then_eval(tmp_path, capsys):
     assert res["success_rate"] == 1.0 and res["policy"] == "expert" and res["env"]["image_size"] == 24
     assert not set(res["seeds"]) & set(summary["seeds_stored"])
     assert "95% Wilson CI" in capsys.readouterr().out
+
+
+def test_eval_cue_swap(tmp_path, capsys):
+    out = tmp_path / "cs.json"
+    assert cli(["eval", "--policy", "expert", "--task", "put_back_block", "--cue-swap", "1", "--image-size", "24",
+                "--no-progress", "--out", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["multi_cue_layouts"] == 1 and r["rows"][0]["cues"] == [0, 1, 2] and r["cue_blind_bound"] == pytest.approx(1 / 3)
+    assert "cue-blind policy: at most 0.33" in capsys.readouterr().out

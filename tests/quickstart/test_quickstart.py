@@ -39,7 +39,7 @@ def test_options_validate():
 def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
     opts = QuickstartOptions(out=tmp_path / "qs", preset="tiny", tasks=("observe_and_pick_up", "pick_place"),
                              variants=("himem", "no_memory", "no_stage2", "dense_history"), episodes=3,
-                             eval_episodes=1, videos=1, workers=1, progress=False)
+                             eval_episodes=1, videos=1, workers=1, progress=False, cue_swap_layouts=1)
     report = run_quickstart(opts)
     res = json.loads((tmp_path / "qs" / "results.json").read_text())
     assert set(res["tasks"]) == {"observe_and_pick_up", "pick_place"}
@@ -48,7 +48,11 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
         assert all(0.0 <= v <= 1.0 for v in t["success"].values()) and t["episodes"] == 1
     assert res["tasks"]["observe_and_pick_up"]["memory"] == "M1" and res["tasks"]["pick_place"]["memory"] == "markov"
     assert res["wall_seconds"] > 0 and res["config"]["preset"] == "tiny"
+    cs = res["tasks"]["observe_and_pick_up"]["cue_swap"]  # the memory task gets the cue-swap test, the Markov one not
+    assert set(cs) == set(res["tasks"]["observe_and_pick_up"]["success"]) and "cue_swap" not in res["tasks"]["pick_place"]
+    assert all(c["layouts"] == 1 and 0 < c["cue_blind_bound"] <= 1 / 3 for c in cs.values())
     text = report.read_text()
+    assert "cue swap" in text
     assert "| observe_and_pick_up | M1 |" in text and (tmp_path / "qs" / "plots" / "success.png").exists()
     assert list((tmp_path / "qs" / "videos").rglob("*.mp4"))
     assert (tmp_path / "qs" / "run_no_stage2" / "stage3").exists() and (tmp_path / "qs" / "run" / "stage3_no_memory").exists()

@@ -36,6 +36,8 @@ def add_arguments(p) -> None:
     p.add_argument("--no-render", action="store_true", help="skip rendering (only for state-based policies like the expert)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", default=None, help="write the result JSON here")
+    p.add_argument("--cue-swap", type=int, default=0, metavar="LAYOUTS",
+                   help="instead: the cue-swap test on LAYOUTS layouts (every cue per layout; does the policy use the cue?)")
 
 
 def evaluate(policy_spec: str, task: str, episodes: int, seed_start: int | None = None, progress: bool = True,
@@ -63,6 +65,19 @@ def main(args) -> int:
     from himem.eval.rollout import format_table
     from himem.eval.runner import evaluate as _evaluate
 
+    if args.cue_swap:
+        from himem.eval.cue_swap import cue_swap
+
+        r = cue_swap(args.policy, args.task, layouts=args.cue_swap, image_size=args.image_size,
+                     seed_start=args.seed_start if args.seed_start is not None else 1_000_000, progress=not args.no_progress)
+        for row in r["rows"]:
+            print(f"seed {row['seed']}: cues {row['cues']}, success per cue {[int(x) for x in row['success_per_cue']]}")
+        print(f"layouts solved for more than one cue: {r['multi_cue_layouts']}/{r['layouts']}; mean success over cues "
+              f"{r['mean_success']:.2f} (a cue-blind policy: at most {r['cue_blind_bound']:.2f})")
+        if args.out:
+            atomic_write_text(Path(args.out), json.dumps(r, indent=2))
+            print(f"wrote {args.out}")
+        return 0
     if args.episodes < 1:
         raise ConfigError(f"--episodes: expected >= 1, got {args.episodes}")
     if args.videos and args.no_render:

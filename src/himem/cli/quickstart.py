@@ -19,6 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=None, help="demonstrations per task (default: QuickstartOptions; --full 200)")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task and variant (default: QuickstartOptions; --full 100)")
     p.add_argument("--videos", type=int, default=2, help="mp4 rollouts per task and variant")
+    p.add_argument("--cue-swap-layouts", type=int, default=8,
+                   help="layouts of the cue-swap test per memory task and variant (does the policy use the cue?); 0 = off")
     p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
     p.add_argument("--full", action="store_true", help="every task and every ablation, 100 evaluation episodes (hours on a CPU)")
     p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
@@ -42,6 +44,7 @@ def main(args: argparse.Namespace) -> int:
         counts["eval_episodes"] = args.eval_episodes or 100
     opts = QuickstartOptions(
         out=Path(args.out), preset=args.preset, tasks=tasks, variants=variants, videos=args.videos, workers=args.workers,
+        cue_swap_layouts=args.cue_swap_layouts,
         overrides=list(args.overrides) + list(getattr(args, "extra_overrides", [])), **counts,
     )
     from himem.envs import get_task

@@ -48,6 +48,25 @@ def results_table(results: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def cue_swap_table(results: dict[str, Any]) -> str:
+    """Markdown table of the cue-swap test (``himem.eval.cue_swap``), or "" when none was run."""
+    rows = [(name, t) for name, t in results["tasks"].items() if t.get("cue_swap")]
+    if not rows:
+        return ""
+    methods: list[str] = []
+    for _, t in rows:
+        methods += [m for m in t["cue_swap"] if m not in methods]
+    out = ["| task | layouts | cue-blind bound | " + " | ".join(METHOD_NAMES.get(m, m) for m in methods) + " |",
+           "|---|---|---|" + "---|" * len(methods)]
+    for name, t in rows:
+        cs = t["cue_swap"]
+        first = next(iter(cs.values()))
+        cells = [f"{100 * cs[m]['mean_success']:.0f}% ({cs[m]['multi_cue_layouts']}/{cs[m]['layouts']})" if m in cs else "-"
+                 for m in methods]
+        out.append(f"| {name} | {first['layouts']} | {100 * first['cue_blind_bound']:.0f}% | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def plot_success(results: dict[str, Any], out: Path) -> Path:
     import matplotlib
 
@@ -87,6 +106,13 @@ def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[s
     lines = ["# HiMem-WAM quickstart report", ""]
     lines += [f"Wall time: {results['wall_seconds'] / 60:.1f} min. Config preset: `{results['config'].get('preset', '?')}`.", ""]
     lines += ["## Closed-loop success", "", results_table(results), "", f"![success per task and method]({plot.relative_to(out_dir)})", ""]
+    cs = cue_swap_table(results)
+    if cs:
+        lines += ["## Does the policy use the cue? (cue swap)", "",
+                  "Every layout is run once per cue value, all else equal. After the cue is hidden those episodes look "
+                  "the same, so a policy that ignores the cue succeeds on at most one cue per layout: its mean success "
+                  "over cues is at most the cue-blind bound. Cells: mean success over layouts and cues (layouts solved "
+                  "for more than one cue).", "", cs, ""]
     for title, paths in (media or {}).items():
         if not paths:
             continue

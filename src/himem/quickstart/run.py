@@ -52,6 +52,7 @@ class QuickstartOptions:
     episodes: int = 200  # demonstrations per task (collected with execution noise: himem collect --noise)
     eval_episodes: int = 30  # closed-loop evaluation episodes per task and variant
     videos: int = 2  # mp4 rollouts per task and variant
+    cue_swap_layouts: int = 8  # layouts of the cue-swap test per memory task and variant (himem.eval.cue_swap); 0 = off
     workers: int = 2  # worker processes for collection and evaluation
     overrides: list[str] = field(default_factory=list)  # extra config overrides (key=value)
     progress: bool = True
@@ -64,6 +65,8 @@ class QuickstartOptions:
             raise ConfigError(f"--variants: unknown variant {unknown[0]!r}{closest(unknown[0], list(VARIANTS))}; valid: {', '.join(VARIANTS)}")
         if "himem" not in self.variants or "no_memory" not in self.variants:
             raise ConfigError("--variants must include himem and no_memory (the report compares them)")
+        if self.cue_swap_layouts < 0:
+            raise ConfigError(f"--cue-swap-layouts must be >= 0 (0 = off), got {self.cue_swap_layouts}")
         if self.episodes < 2 or self.eval_episodes < 1:
             raise ConfigError(f"--episodes must be >= 2 and --eval-episodes >= 1, got {self.episodes}, {self.eval_episodes}")
 
@@ -159,6 +162,31 @@ class Pipeline:
                 res[task][v] = json.loads(path.read_text())
         return res
 
+    def cue_swap(self, ckpts: dict[str, str]) -> dict[str, dict[str, dict]]:
+        """The cue-swap test on every memory task: does the policy use the cue at all (himem.eval.cue_swap)."""
+        from himem.envs import TASKS
+        from himem.eval.cue_swap import cue_swap
+
+        res: dict[str, dict[str, dict]] = {}
+        if self.o.cue_swap_layouts == 0:
+            return res
+        for task in self.o.tasks:
+            if TASKS[task]["memory"] == "markov":
+                continue
+            res[task] = {}
+            for v, ck in ckpts.items():
+                path = self.out / "eval" / f"cue_swap_{task}__{v}.json"
+
+                def run(task=task, ck=ck, path=path):
+                    r = cue_swap(ck, task, layouts=self.o.cue_swap_layouts, image_size=self.image_size, progress=self.o.progress)
+                    atomic_write_text(path, json.dumps(r, indent=2, default=str))
+                    return str(path)
+
+                self.step(f"cue_swap_{task}__{v}", run)
+                r = json.loads(path.read_text())
+                res[task][v] = {k: r[k] for k in ("layouts", "multi_cue_layouts", "mean_success", "cue_blind_bound")}
+        return res
+
 
 def run_quickstart(opts: QuickstartOptions) -> Path:
     """Run every step (skipping finished ones); returns the report path."""
@@ -174,6 +202,7 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
     p.stage2()
     ckpts = p.stage3()
     evals = p.evaluate(ckpts)
+    swaps = p.cue_swap(ckpts)
     wall = time.time() - t0 + (float(prev.read_text()) if prev.exists() else 0.0)
     results: dict[str, Any] = {"tasks": {}, "wall_seconds": wall, "config": to_dict(p.cfg),
                                "quickstart": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(opts).items()},
@@ -187,6 +216,8 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
             t["mean_length"][v] = r.get("mean_length")
             t["latency_ms"][v] = (r.get("latency_ms") or {}).get("mean")
             media["Rollout videos"] += [str(x) for x in r.get("videos", [])]
+        if task in swaps:
+            t["cue_swap"] = swaps[task]
         results["tasks"][task] = t
     media["Memory-write timelines"] = _memory_timelines(p, evals)
     media["Skill segmentation"] = sorted(str(x) for x in (p.out / "plots").glob("segments_*.png"))

@@ -79,6 +79,10 @@ class Task:
     def layout(self, w, rng, cue, env) -> dict:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def swap_cues(self, w) -> list[int]:
+        """The cue values that lead to different episodes on the layout in ``w`` (the cue-swap test)."""
+        return list(range(self.n_cues))
+
     def instruction(self, fields: dict, rng, split: str) -> str:
         pool = {"train": self.templates[:-HELDOUT], "heldout": self.templates[-HELDOUT:], "all": self.templates}[split]
         return pool[int(rng.integers(len(pool)))].format(**fields)
@@ -133,6 +137,9 @@ class ObserveAndPickUp(Task):
 
     def hide_cue(self, w):
         w.hide("target")
+
+    def swap_cues(self, w):
+        return list(range(w.s.n))  # target = cue % n
 
     def on_step(self, w, env):
         a = w.held_by(f"cand{w.s.target}")
