@@ -37,7 +37,8 @@ def test_spatial_query_soft_argmax_points_at_the_matching_position():
 
 
 def _cfg(**kw):
-    base = dict(hidden_dim=32, image_widths=[8, 16], planner_layers=1, planner_heads=2, executor_hidden=32, executor_layers=1)
+    base = {"hidden_dim": 32, "image_widths": [8, 16], "planner_layers": 1, "planner_heads": 2, "executor_hidden": 32,
+            "executor_layers": 1}
     return PolicyConfig(**(base | kw))
 
 

@@ -50,7 +50,7 @@ class SpatialQuery(nn.Module):
         self.out = nn.Sequential(nn.Linear(queries * (channels + 2), dim), nn.LayerNorm(dim))
 
     def forward(self, fmap: Tensor, cond: Tensor, return_attention: bool = False):
-        N, C, h, w = fmap.shape
+        N, _, h, w = fmap.shape
         k = self.key(fmap).flatten(2)  # (N, D, h*w)
         q = self.query(cond).reshape(N, self.queries, self.dim) + self.offset  # (N, Q, D)
         att = torch.einsum("nqd,ndp->nqp", q, k).mul(self.dim**-0.5).softmax(-1)  # (N, Q, h*w)

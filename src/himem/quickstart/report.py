@@ -109,10 +109,10 @@ def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[s
     cs = cue_swap_table(results)
     if cs:
         lines += ["## Does the policy use the cue? (cue swap)", "",
-                  "Every layout is run once per cue value, all else equal. After the cue is hidden those episodes look "
-                  "the same, so a policy that ignores the cue succeeds on at most one cue per layout: its mean success "
-                  "over cues is at most the cue-blind bound. Cells: mean success over layouts and cues (layouts solved "
-                  "for more than one cue).", "", cs, ""]
+                  ("Every layout is run once per cue value, all else equal. After the cue is hidden those episodes look "
+                   "the same, so a policy that ignores the cue succeeds on at most one cue per layout: its mean success "
+                   "over cues is at most the cue-blind bound. Cells: mean success over layouts and cues (layouts solved "
+                   "for more than one cue)."), "", cs, ""]
     for title, paths in (media or {}).items():
         if not paths:
             continue
