@@ -1,6 +1,7 @@
 """The quickstart main job end to end on the tiny preset: every stage, every variant, the report."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -67,6 +68,23 @@ def test_results_table_means():
                    "b": {"memory": "M1", "episodes": 2, "success": {"himem": 0.5, "no_memory": 0.0}}}}
     t = results_table(r)
     assert "| *mean M1* | M1 | | **75%** | **25%** |" in t
+
+
+def test_report_links_are_relative_to_the_report(tmp_path, monkeypatch):
+    """``--out runs/quickstart`` (a relative path): media links in report.md must resolve from the report's folder."""
+    import re
+
+    from himem.quickstart.report import write_report
+
+    monkeypatch.chdir(tmp_path)
+    out = Path("runs") / "qs"
+    (out / "videos" / "t__himem").mkdir(parents=True)
+    (out / "videos" / "t__himem" / "t_seed1.mp4").write_bytes(b"")
+    r = {"tasks": {"t": {"memory": "M1", "episodes": 1, "success": {"himem": 1.0, "no_memory": 0.0}}}, "wall_seconds": 1.0,
+         "config": {"preset": "tiny"}}
+    report = write_report(out, r, {"Rollout videos": [str(out / "videos" / "t__himem" / "t_seed1.mp4")]})
+    links = re.findall(r"\]\(([^)]+)\)", report.read_text())
+    assert links and all((report.parent / link).exists() for link in links), links
 
 
 def test_user_overrides_beat_the_quickstart_budget(tmp_path):

@@ -98,6 +98,14 @@ def plot_success(results: dict[str, Any], out: Path) -> Path:
     return out
 
 
+def _relative(p: Path, out_dir: Path) -> Path:
+    """``p`` relative to the report's directory when it lies inside it (links in report.md), else ``p``."""
+    try:
+        return p.resolve().relative_to(out_dir.resolve())
+    except ValueError:
+        return p
+
+
 def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[str]] | None = None, notes: list[str] | None = None) -> Path:
     """Write ``results.json`` and ``report.md`` (+ plots) into ``out_dir``; returns the report path."""
     out_dir = Path(out_dir)
@@ -111,14 +119,16 @@ def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[s
         lines += ["## Does the policy use the cue? (cue swap)", "",
                   ("Every layout is run once per cue value, all else equal. After the cue is hidden those episodes look "
                    "the same, so a policy that ignores the cue succeeds on at most one cue per layout: its mean success "
-                   "over cues is at most the cue-blind bound. Cells: mean success over layouts and cues (layouts solved "
-                   "for more than one cue)."), "", cs, ""]
+                   "over cues is at most the cue-blind bound. Where the robot acts while the cue is still visible "
+                   "(put_back_block: it carries the block off the cued spot), a policy can leave a trace of the cue in "
+                   "the scene, such as where on the mat it put the block, and pass the bound without memory. Cells: "
+                   "mean success over layouts and cues (layouts solved for more than one cue)."), "", cs, ""]
     for title, paths in (media or {}).items():
         if not paths:
             continue
         lines += [f"## {title}", ""]
         for p in paths:
-            rel = Path(p).relative_to(out_dir) if Path(p).is_absolute() and str(p).startswith(str(out_dir)) else Path(p)
+            rel = _relative(Path(p), out_dir)
             lines.append(f"![{rel.name}]({rel})" if str(rel).endswith(".png") else f"- [{rel.parent.name}/{rel.name}]({rel})")
         lines.append("")
     if notes:
