@@ -143,6 +143,7 @@ def test_put_back_block_button_latches_when_pressed():
         lit.append(tuple(env.world.rgba["button"]) == BUTTON_LATCHED)
         if term or trunc:
             break
+    env.close()
     assert info["success"]
     k = lit.index(True)  # the press
     assert not any(lit[:k]) and all(lit[k:])  # unlit before, lit from the press to the end

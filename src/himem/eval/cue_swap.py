@@ -44,12 +44,14 @@ def cue_swap(policy: str, task: str, layouts: int = 8, image_size: int | None = 
         from tqdm.auto import tqdm
 
         it = tqdm(seeds, desc=f"cue swap {task}", unit="layout")
-    for seed in it:
-        env.reset(seed=seed)
-        cues = env.unwrapped.task.swap_cues(env.unwrapped.world)
-        res = [run_episode(pol, env, seed, options={"cue": c}).success for c in cues]
-        rows.append({"seed": seed, "cues": cues, "success_per_cue": res})
-    runner.close()
+    try:
+        for seed in it:
+            env.reset(seed=seed)
+            cues = env.unwrapped.task.swap_cues(env.unwrapped.world)
+            res = [run_episode(pol, env, seed, options={"cue": c}).success for c in cues]
+            rows.append({"seed": seed, "cues": cues, "success_per_cue": res})
+    finally:
+        runner.close()  # the renderer's GL context is released here, not by the garbage collector
     return {
         "task": task, "policy": str(policy), "layouts": layouts,
         "rows": rows,
