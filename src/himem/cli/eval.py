@@ -69,7 +69,7 @@ def main(args) -> int:
         from himem.eval.cue_swap import cue_swap
 
         r = cue_swap(args.policy, args.task, layouts=args.cue_swap, image_size=args.image_size,
-                     seed_start=args.seed_start if args.seed_start is not None else 1_000_000, progress=not args.no_progress)
+                     seed_start=args.seed_start, progress=not args.no_progress)
         for row in r["rows"]:
             print(f"seed {row['seed']}: cues {row['cues']}, success per cue {[int(x) for x in row['success_per_cue']]}")
         print(f"layouts solved for more than one cue: {r['multi_cue_layouts']}/{r['layouts']}; mean success over cues "

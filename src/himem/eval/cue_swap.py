@@ -22,7 +22,7 @@ from himem.errors import ConfigError
 from himem.eval.rollout import EVAL_SEED_START, run_episode
 
 
-def cue_swap(policy: str, task: str, layouts: int = 8, image_size: int | None = None, seed_start: int = EVAL_SEED_START,
+def cue_swap(policy: str, task: str, layouts: int = 8, image_size: int | None = None, seed_start: int | None = None,
              progress: bool = False) -> dict[str, Any]:
     """Run every distinct cue on ``layouts`` layouts; ``policy`` is a spec for ``load_policy`` ('expert', a checkpoint
     or run directory, 'module:factory'); frames are rendered at the checkpoint's image size unless ``image_size``."""
@@ -34,6 +34,7 @@ def cue_swap(policy: str, task: str, layouts: int = 8, image_size: int | None = 
         raise ConfigError(f"cue_swap: {task} is a Markov task (no cue to swap); use a memory task")
     if layouts < 1:
         raise ConfigError(f"cue_swap: layouts must be >= 1, got {layouts}")
+    seed_start = EVAL_SEED_START if seed_start is None else seed_start
     runner = Runner(str(policy), task, {"image_size": image_size})
     env, pol = runner.env, runner.policy
     t0 = time.time()

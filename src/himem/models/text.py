@@ -95,6 +95,7 @@ class TextEncoder(nn.Module):
         texts = [str(t) for t in texts]
         if self.kind == "hash":
             ids, offsets = self._hash_ids(texts)
-            empty = torch.tensor([not ngrams(t) for t in texts], device=ids.device)  # (B,) no words at all
+            ends = torch.cat([offsets[1:], offsets.new_tensor([ids.numel()])])
+            empty = ends == offsets  # (B,) a text with no n-grams at all
             return self.norm(self.bag(ids, offsets)).masked_fill(empty[:, None], 0.0)  # (B, out_dim)
         return self.proj(self._minilm(texts))  # (B, out_dim)
