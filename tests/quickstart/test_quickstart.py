@@ -93,3 +93,13 @@ def test_user_overrides_beat_the_quickstart_budget(tmp_path):
     assert "train3.steps=1200" in PRESET_OVERRIDES["cpu"]
     p = Pipeline(QuickstartOptions(out=tmp_path / "q", preset="cpu", overrides=["train3.steps=5"]))
     assert p.cfg.train3.steps == 5 and p.cfg.data.image_size == 32 and p.cfg.data.store == str(tmp_path / "q" / "data")
+
+
+def test_full_runs_every_single_arm_task():
+    """--full trains every task the quickstart's front + wrist cameras can run (the bimanual task has two wrists)."""
+    from himem.cli.quickstart import full_tasks
+    from himem.envs import TASKS
+
+    tasks = full_tasks()
+    assert "swap_blocks_bimanual" not in tasks and "pick_place" in tasks and "observe_and_pick_up" in tasks
+    assert set(tasks) == {t for t, s in TASKS.items() if s["arms"] == 1} and len(tasks) == len(TASKS) - 1

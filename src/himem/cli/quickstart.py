@@ -26,13 +26,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
 
 
+def full_tasks() -> tuple[str, ...]:
+    """``--full``'s tasks: every single-arm task of the suite (the quickstart's cameras are front + wrist)."""
+    from himem.envs import TASKS
+
+    return tuple(t for t, spec in TASKS.items() if spec["arms"] == 1)
+
+
 def main(args: argparse.Namespace) -> int:
     from himem.quickstart.run import VARIANTS, QuickstartOptions, run_quickstart
 
     if args.full:
-        from himem.envs import TASKS
-
-        tasks = tuple(t for t, spec in TASKS.items() if getattr(spec, "arms", 1) == 1)
+        tasks = full_tasks()
         variants = tuple(VARIANTS)
     else:
         tasks = tuple(t for t in args.tasks.split(",") if t)
