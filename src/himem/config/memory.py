@@ -7,7 +7,7 @@ app_ft_loss (L_ft), app_gate_loss (L_gate), app_teacher_memory / app_teacher_tok
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 from himem.config.base import check
 
@@ -52,6 +52,14 @@ class MemoryConfig:
     lambda_w: float = 0.01  # lambda_w: L1 sparsity on the write gate alpha^w inside L_gate
     gate_pos_weight: float = 4.0  # BCE weight of boundary steps in L_gate (boundaries are ~1 in 10-20 steps; a missed
     #                               write loses an event, an extra one costs a slot); 1.0 = the paper's plain BCE
+    # ---- subgoal targets (our addition to L_ft; models/subgoal.py, docs/stage3.md "Subgoal targets") -------------
+    subgoal_events: int = 0  # J: x~_t also predicts the end-effector position at the next J gripper events (grasp or
+    #                          release) after t, taken from the demonstration; 0 = off (the paper's L_ft exactly)
+    subgoal_weight: float = 1.0  # weight of L_sub (masked MSE in normalized proprio units) in L_ft
+    gripper_dims: list[int] = field(default_factory=lambda: [3])  # action dims of the gripper command (one per arm;
+    #                                                                the suite's [dx, dy, dz, grip] per arm: 3, or 3,7)
+    position_dims: list[int] = field(default_factory=lambda: [0, 1, 2])  # proprio dims of the end-effector position
+    #                                                                       (the suite's [x, y, z, opening, holding])
     init_from_stage2: bool = True  # initialise encoder/planner/executor from RUN/stage2 when it exists
     freeze_encoder: bool = False  # keep the (Stage II) encoder E_theta frozen in Stage III; the paper fine-tunes it
     cache_features: bool = True  # with freeze_encoder and the small planner: encode every frame once before training
@@ -79,6 +87,12 @@ class MemoryConfig:
         check(self.gmm_min_std > 0, "memory.gmm_min_std", f"expected > 0, got {self.gmm_min_std}")
         check(self.gate_pos_weight > 0, "memory.gate_pos_weight", f"expected > 0 (1 = plain BCE), got {self.gate_pos_weight}")
         check(0.0 < self.chunk_discount <= 1.0, "memory.chunk_discount", f"expected in (0, 1] (1 = uniform), got {self.chunk_discount}")
+        check(self.subgoal_events >= 0, "memory.subgoal_events", f"expected >= 0 (0 = off), got {self.subgoal_events}")
+        check(self.subgoal_weight >= 0, "memory.subgoal_weight", f"loss weights must be >= 0, got {self.subgoal_weight}")
+        for name in ("gripper_dims", "position_dims"):
+            dims = getattr(self, name)
+            check(len(dims) >= 1 and all(d >= 0 for d in dims) and len(set(dims)) == len(dims), f"memory.{name}",
+                  f"expected distinct indices >= 0, e.g. memory.{name}=0,1,2; got {dims}")
         for name in ("alpha_h", "alpha_l", "alpha_b", "alpha_m", "lambda_r", "lambda_w"):
             v = getattr(self, name)
             check(v >= 0, f"memory.{name}", f"loss weights must be >= 0, got {v}")

@@ -45,9 +45,10 @@ from torch import Tensor, nn
 
 from himem import constants as C
 from himem.data.sampler import chunk_targets
-from himem.errors import DataError
+from himem.errors import ConfigError, DataError
 from himem.models.action_decoder import ActionDecoder, ActionOutput, masked_mean
 from himem.models.memory import GatedMemory, MemorySpatialRead, MemoryState, gate_loss, masked_mean_pool
+from himem.models.subgoal import SubgoalHead, gripper_events, subgoal_targets
 
 OBS_FEATURES = "observation.features"  # (B, T, D) cached encoder output x_t (frozen encoder; see stage3.FeatureSource)
 OBS_FEATURE_TOKENS = "observation.feature_tokens"  # (B, T, N, D) cached encoder tokens (planner_obs_tokens)
@@ -126,6 +127,16 @@ class HiMemWAM(nn.Module):
             ch = self.encoder.vision.stage_channels(cfg.policy.spatial_stage)
             self.spatial_read = MemorySpatialRead(ch, d, cfg.memory.spatial_read, len(cfg.data.cameras))
         self.action_decoder = ActionDecoder(cfg.memory, spec.latent_dim, d, spec.action_dim, cfg.data.chunk)
+        self.subgoal = None  # G(x~_t): positions at the next J gripper events (memory.subgoal_events; models/subgoal.py)
+        if cfg.memory.subgoal_events > 0:
+            m = cfg.memory
+            for name, dims, n, what in (("gripper_dims", m.gripper_dims, spec.action_dim, "action"),
+                                        ("position_dims", m.position_dims, spec.proprio_dim, "proprio")):
+                if max(dims) >= n:
+                    raise ConfigError(f"memory.{name}: index {max(dims)} is out of range for the store's {n}-dim {what}; "
+                                      f"set memory.{name} to the {what} dims of the gripper command / end-effector position "
+                                      f"(or memory.subgoal_events=0)")
+            self.subgoal = SubgoalHead(d, m.subgoal_events, len(m.position_dims), m.gate_hidden)
         self.register_buffer("model_spec", spec.as_tensor())  # persisted: rebuild without the store
         if cfg.memory.freeze_encoder:
             self.encoder.requires_grad_(False)  # the Trainer optimizes only parameters that require grad
@@ -198,7 +209,14 @@ class HiMemWAM(nn.Module):
         zl_chunk, zl_mask = chunk_targets(zl, zl_valid, K)  # (B,W,K,D_l), (B,W,K)
         zl_mask = zl_mask & zl_valid[:, :W, None]  # as Stage II: a step without its own transition has no latent target
         step = pad[:, :W]  # (B, W) decision step inside the episode
-        return {
+        sub = {}
+        if self.subgoal is not None:  # positions at the next J gripper events after t (models/subgoal.py)
+            m = self.mcfg
+            prop = _require(batch, C.OBS_PROPRIO, "proprio (the subgoal targets' positions)")
+            ev = gripper_events(batch[C.ACTIONS][..., m.gripper_dims], batch[C.ACTIONS_MASK].bool() & pad)  # (B, L)
+            sub_t, sub_m = subgoal_targets(ev, prop[..., m.position_dims], W, m.subgoal_events)  # (B,W,J,P), (B,W,J)
+            sub = {"sub": sub_t, "sub_mask": sub_m & step[..., None]}
+        return sub | {
             "W": W,
             "obs": {k: batch[k][:, :W] for k in (C.OBS_IMAGES, C.OBS_PROPRIO, OBS_FEATURES, OBS_FEATURE_TOKENS) if k in batch}
             | {C.OBS_INSTRUCTION: batch[C.OBS_INSTRUCTION]},
@@ -296,6 +314,10 @@ class HiMemWAM(nn.Module):
         loss = l_act + m.alpha_h * l_plan + m.alpha_l * l_exec + m.alpha_b * l_bd
         metrics = {"loss/act": l_act.detach(), "loss/plan": l_plan.detach(), "loss/exec": l_exec.detach(),
                    "loss/bd": l_bd.detach()}
+        if self.subgoal is not None:
+            l_sub = masked_mean((self.subgoal(out.x_tilde) - tg["sub"]).pow(2).mean(-1), tg["sub_mask"])  # (B,W,J) -> ()
+            loss = loss + m.subgoal_weight * l_sub
+            metrics["loss/subgoal"] = l_sub.detach()
         if self.memory is not None:
             l_gate, gm = gate_loss(out.write_logit, out.alpha_r, tg["b"], tg["b_mask"], tg["step"], m.lambda_r, m.lambda_w,
                                    pos_weight=m.gate_pos_weight)

@@ -1,0 +1,95 @@
+"""Subgoal targets (memory.subgoal_events): gripper events, next-event positions, the head in L_ft."""
+
+import pytest
+import torch
+from himem_standins import make_batch, make_model, tiny_cfg
+
+from himem import constants as C
+from himem.errors import ConfigError
+from himem.models.subgoal import gripper_events, subgoal_targets
+
+
+def test_gripper_events_are_command_switches_inside_the_valid_steps():
+    grip = torch.tensor([[-1, -1, 1, 1, 1, -1, -1, 1.0], [0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2]]).unsqueeze(-1)
+    valid = torch.ones(2, 8, dtype=torch.bool)
+    valid[0, 7] = False  # the last switch lies in padding
+    ev = gripper_events(grip, valid)
+    assert ev[0].nonzero().flatten().tolist() == [2, 5]
+    assert not ev[1].any()  # a constant command has no events
+    # a continuous command: small wiggles are not events, a jump across half the range is
+    g = torch.tensor([[0.0, 0.05, 0.02, 0.9, 0.95, 1.0, 0.1]]).unsqueeze(-1)
+    assert gripper_events(g, torch.ones(1, 7, dtype=torch.bool))[0].nonzero().flatten().tolist() == [3, 6]
+    # two arms: an event when either gripper switches
+    two = torch.stack([grip[0, :, 0], torch.tensor([1, 1, 1, -1, -1, -1, -1, -1.0])], -1)[None]
+    assert gripper_events(two, torch.ones(1, 8, dtype=torch.bool))[0].nonzero().flatten().tolist() == [2, 3, 5, 7]
+
+
+def test_subgoal_targets_match_a_loop_reference():
+    g = torch.Generator().manual_seed(0)
+    B, L, W, J, P = 3, 30, 24, 3, 2
+    events = torch.rand(B, L, generator=g) < 0.15
+    events[:, 0] = False
+    pos = torch.randn(B, L, P, generator=g)
+    tgt, mask = subgoal_targets(events, pos, W, J)
+    assert tgt.shape == (B, W, J, P) and mask.shape == (B, W, J)
+    for b in range(B):
+        steps = events[b].nonzero().flatten().tolist()
+        for t in range(W):
+            after = [s for s in steps if s > t]
+            for j in range(J):
+                assert bool(mask[b, t, j]) == (j < len(after))
+                if j < len(after):
+                    torch.testing.assert_close(tgt[b, t, j], pos[b, after[j]])
+
+
+def _cfg(**kw):
+    return tiny_cfg(subgoal_events=2, gripper_dims=[1], position_dims=[0, 1, 2], **kw)
+
+
+def _batch(cfg, **kw):
+    b = make_batch(cfg, **kw)
+    L = b[C.PAD_MASK].shape[1]
+    b[C.ACTIONS][..., 1] = torch.where((torch.arange(L) // 5) % 2 == 0, -1.0, 1.0)  # grasp / release every 5 steps
+    return b
+
+
+def test_subgoal_loss_falls_and_reaches_the_memory_and_the_encoder():
+    cfg = _cfg(teacher_warmup_steps=1000)
+    m = make_model(cfg)
+    torch.nn.init.normal_(m.memory.w_m.weight, std=0.5)
+    b = _batch(cfg, B=2, L=24)
+    loss, metrics = m(b)
+    assert "loss/subgoal" in metrics and metrics["loss/subgoal"] > 0
+    out, tg, _ = m.run_parallel(b)  # L_sub alone reaches the read path, the written tokens and the encoder
+    l_sub = ((m.subgoal(out.x_tilde) - tg["sub"]).pow(2).mean(-1) * tg["sub_mask"]).sum()
+    l_sub.backward()
+    named = dict(m.named_parameters())
+    for name in ("subgoal.net.0.weight", "memory.w_m.weight", "memory.token_net.0.weight", "encoder.img.weight"):
+        assert named[name].grad is not None and named[name].grad.abs().sum() > 0, name
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    first = None
+    for i in range(40):
+        m.on_step(i)
+        loss, metrics = m(b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = first if first is not None else metrics["loss/subgoal"].item()
+    assert metrics["loss/subgoal"].item() < 0.5 * first
+
+
+def test_subgoal_off_is_the_papers_loss_and_bad_dims_are_config_errors():
+    m = make_model(tiny_cfg())
+    assert m.subgoal is None and "loss/subgoal" not in m(make_batch(tiny_cfg()))[1]
+    with pytest.raises(ConfigError, match="memory.gripper_dims"):
+        make_model(tiny_cfg(subgoal_events=1, gripper_dims=[5]))  # the stand-in store has 2 action dims
+    with pytest.raises(ConfigError, match="memory.position_dims"):
+        make_model(tiny_cfg(subgoal_events=1, gripper_dims=[1], position_dims=[0, 3]))  # 3 proprio dims
+
+
+def test_no_memory_ablation_gets_the_same_subgoal_loss():
+    cfg = _cfg()
+    cfg.memory = type(cfg.memory)(**{**vars(cfg.memory), "enabled": False})
+    m = make_model(cfg)
+    loss, metrics = m(_batch(cfg))
+    assert m.memory is None and metrics["loss/subgoal"] > 0
