@@ -54,3 +54,21 @@ def test_eval_cue_swap(tmp_path, capsys):
     r = json.loads(out.read_text())
     assert r["multi_cue_layouts"] == 1 and r["rows"][0]["cues"] == [0, 1, 2] and r["cue_blind_bound"] == pytest.approx(1 / 3)
     assert "cue-blind policy: at most 0.33" in capsys.readouterr().out
+
+
+def test_collect_append_resumes_instead_of_storing_seeds_twice(tmp_path):
+    """A killed `collect --append` (a quickstart re-run) continues after the last stored seed of that task."""
+    from himem.cli.collect import collect, stored_seeds
+
+    out = tmp_path / "store"
+    kw = dict(workers=1, append=True, progress=False, image_size=16, delay=2)
+    collect("pick_place", 2, out, **kw)  # the part that got stored before the kill
+    collect("press_button", 1, out, **kw)  # another task in the same store does not count
+    s = collect("pick_place", 4, out, **kw)  # the re-run asks for the full count
+    store = EpisodeStore(out)
+    seeds = stored_seeds(store, "pick_place")
+    assert len(seeds) == 4 == len(set(seeds)) and s["episodes_resumed"] == 2 and s["episodes_stored"] == 4
+    assert s["attempts"] == 2 and len(store) == 5
+    again = collect("pick_place", 4, out, **kw)  # a finished collection is a no-op
+    assert again["attempts"] == 0 and again["episodes_stored"] == 4 and len(EpisodeStore(out)) == 5
+    assert stored_seeds(store, "pick_place", seed_start=100) == []  # another seed range collects anew

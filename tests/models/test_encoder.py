@@ -1,11 +1,12 @@
-"""ObservationEncoder and its instruction-queried spatial readout (SpatialQuery)."""
+"""ObservationEncoder and its instruction-queried spatial readouts (SpatialQuery over a stage map, PixelQuery over pixels)."""
 
 import pytest
 import torch
 
 from himem.config.policy import PolicyConfig
 from himem.errors import ConfigError
-from himem.models.encoder import ObservationEncoder, SpatialQuery
+from himem.errors import DataError
+from himem.models.encoder import ObservationEncoder, PixelQuery, SpatialQuery
 
 COLOURS = {"red": (1.0, 0.1, 0.1), "green": (0.1, 1.0, 0.1), "blue": (0.1, 0.1, 1.0)}
 
@@ -42,10 +43,35 @@ def _cfg(**kw):
     return PolicyConfig(**(base | kw))
 
 
-@pytest.mark.parametrize("queries", [0, 2])
-def test_encoder_tokens_and_gradients(queries):
+def test_pixel_query_finds_the_queried_colour_and_its_position_bias_masks_a_distractor():
+    pq = PixelQuery(dim=3, queries=1, cameras=2, image_size=8, key_dim=3)
+    with torch.no_grad():
+        pq.key.weight.copy_(torch.eye(3)[:, :, None, None])
+        pq.key.bias.zero_()
+        pq.query.weight.copy_(torch.eye(3) * 10.0)  # cond = a colour direction
+        pq.query.bias.zero_()
+    img = torch.zeros(2, 3, 8, 8)  # two views of one frame (view index fastest)
+    img[0, 0, 2, 5] = 1.0  # view 0: a red pixel at row 2, column 5
+    img[1, 0, 6, 1] = 1.0  # view 1: a red pixel at row 6, column 1
+    img[0, 2, 7, 7] = 1.0  # view 0: a blue pixel
+    red = torch.tensor([[1.0, 0.0, 0.0]]).expand(2, 3)
+    tok, att = pq(img, red, return_attention=True)
+    assert tok.shape == (2, 3) and att.shape == (2, 1, 64)
+    torch.testing.assert_close(att.sum(-1), torch.ones(2, 1))
+    assert int(att[0, 0].argmax()) == 2 * 8 + 5 and int(att[1, 0].argmax()) == 6 * 8 + 1
+    assert int(pq(img, torch.tensor([[0.0, 0.0, 1.0]]).expand(2, 3), return_attention=True)[1][0, 0].argmax()) == 63
+    with torch.no_grad():
+        pq.pos[0, 0, 2 * 8 + 5] = -1e4  # view 0 learns to ignore that place (the suite's red lamp)
+    _, att = pq(img, red, return_attention=True)
+    assert int(att[0, 0].argmax()) != 2 * 8 + 5 and int(att[1, 0].argmax()) == 6 * 8 + 1  # view 1 unchanged
+    with pytest.raises(DataError, match="PixelQuery"):
+        pq(torch.zeros(3, 3, 8, 8), torch.zeros(3, 3))  # not a whole number of 2-view frames
+
+
+@pytest.mark.parametrize(("queries", "source"), [(0, "stage"), (2, "stage"), (2, "pixels")])
+def test_encoder_tokens_and_gradients(queries, source):
     torch.manual_seed(0)
-    enc = ObservationEncoder(_cfg(spatial_queries=queries), cameras=2, proprio_dim=3, image_size=16)
+    enc = ObservationEncoder(_cfg(spatial_queries=queries, spatial_source=source), cameras=2, proprio_dim=3, image_size=16)
     x, tokens = enc(torch.rand(2, 3, 2, 3, 16, 16), torch.randn(2, 3, 3), ["pick the red block", "pick the blue block"],
                     return_tokens=True)
     assert x.shape == (2, 3, 32)
@@ -55,6 +81,10 @@ def test_encoder_tokens_and_gradients(queries):
     if queries:
         assert enc.spatial.query.weight.grad.abs().sum() > 0  # the instruction reaches the spatial attention
         assert enc.spatial.key.weight.grad.abs().sum() > 0
+    if source == "pixels":  # the spatial map is the frame itself (what memory.spatial_read then queries)
+        assert enc.spatial.pos.grad.abs().sum() > 0
+        imgs = torch.rand(1, 2, 2, 3, 16, 16)
+        assert torch.equal(enc.encode(imgs, torch.randn(1, 2, 3), ["x"]).spatial_map, imgs)
 
 
 def test_spatial_stage_is_validated():
@@ -62,6 +92,8 @@ def test_spatial_stage_is_validated():
         _cfg(spatial_queries=1, spatial_stage=2)
     with pytest.raises(ConfigError, match="policy.spatial_queries"):
         _cfg(spatial_queries=-1)
+    with pytest.raises(ConfigError, match="policy.spatial_source"):
+        _cfg(spatial_queries=1, spatial_source="pixel")
 
 
 def _grounding_batch(n, gen):
@@ -78,12 +110,14 @@ def _grounding_batch(n, gen):
     return imgs, names, torch.tensor(labels)
 
 
-def test_spatial_query_learns_which_slot_the_instruction_names():
+@pytest.mark.parametrize("source", ["stage", "pixels"])
+def test_spatial_query_learns_which_slot_the_instruction_names(source):
     """Fixed tiny grounding problem: with the spatial query the which-slot loss falls far below chance (ln 3)."""
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
     imgs, names, y = _grounding_batch(48, gen)
-    enc = ObservationEncoder(_cfg(spatial_queries=1, spatial_stage=0), cameras=1, proprio_dim=1, image_size=16)
+    enc = ObservationEncoder(_cfg(spatial_queries=1, spatial_stage=0, spatial_source=source), cameras=1, proprio_dim=1,
+                             image_size=16)
     head = torch.nn.Linear(32, 3)
     opt = torch.optim.Adam([*enc.parameters(), *head.parameters()], lr=3e-3)
     proprio = torch.zeros(48, 1, 1)

@@ -171,8 +171,9 @@ def test_missing_source_is_a_clear_error():
         m(b)
 
 
-@pytest.mark.parametrize(("obs_tokens", "spatial_read"), [(False, 0), (True, 0), (False, 2)])
-def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_tokens, spatial_read):
+@pytest.mark.parametrize(("obs_tokens", "spatial_read", "source"),
+                         [(False, 0, "stage"), (True, 0, "stage"), (False, 2, "stage"), (False, 2, "pixels")])
+def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_tokens, spatial_read, source):
     pytest.importorskip("himem.models.encoder")
     pytest.importorskip("himem.models.planner")
     pytest.importorskip("himem.models.executor")
@@ -181,7 +182,7 @@ def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_to
     from himem.models.himem_wam import HiMemWAM, ModelSpec
 
     cfg = tiny_cfg(max_tokens=3, spatial_read=spatial_read)
-    cfg.policy = dataclasses.replace(cfg.policy, planner_obs_tokens=obs_tokens)
+    cfg.policy = dataclasses.replace(cfg.policy, planner_obs_tokens=obs_tokens, spatial_source=source)
     spec = ModelSpec(proprio_dim=3, action_dim=2, latent_dim=cfg.tokenizer.latent_dim, skill_dim=cfg.skills.skill_dim)
     torch.manual_seed(0)
     m = visible_memory(HiMemWAM(cfg, spec)).eval()  # default_submodules: the real encoder / planner / executor

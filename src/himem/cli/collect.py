@@ -167,18 +167,25 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
     env_cfg = probe.config()
     probe.close()
     before = len(store)
+    # Resume: with append, the episodes of this task already stored from seed_start on count toward `episodes`, so a
+    # killed `himem collect --append` (or quickstart) re-run continues after the last stored seed instead of storing
+    # the same seeds twice. Use a larger --episodes or another --seed-start to add more.
+    resumed = stored_seeds(store, task, seed_start) if append else []
+    todo = max(0, episodes - len(resumed))
     t0 = time.perf_counter()
     stats: list[dict] = []
-    next_seed, max_attempts = seed_start, 3 * episodes
-    bar = tqdm(total=episodes, desc=f"collect {task}", unit="ep", disable=not progress)
+    next_seed, max_attempts = (max(resumed) + 1 if resumed else seed_start), 3 * todo
+    bar = tqdm(total=episodes, initial=min(len(resumed), episodes), desc=f"collect {task}", unit="ep", disable=not progress)
     pool = None
-    if workers > 1:
+    if todo == 0:
+        workers = 1  # nothing left to collect: no worker pool
+    elif workers > 1:
         pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(task, env_kwargs, str(store.root), (noise, noise_prob)))
     else:
         _init(task, env_kwargs, str(store.root), (noise, noise_prob))
     try:
-        while sum(s["success"] for s in stats) < episodes and len(stats) < max_attempts:
-            need = min(episodes - sum(s["success"] for s in stats), max_attempts - len(stats))
+        while sum(s["success"] for s in stats) < todo and len(stats) < max_attempts:
+            need = min(todo - sum(s["success"] for s in stats), max_attempts - len(stats))
             seeds = list(range(next_seed, next_seed + need))
             next_seed += need
             it = pool.imap_unordered(_collect_one, seeds) if pool else map(_collect_one, seeds)
@@ -197,15 +204,27 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
         if not s["success"]:
             fails[s["reason"]] = fails.get(s["reason"], 0) + 1
     summary = {
-        "task": task, "episodes_requested": episodes, "episodes_stored": len(ok), "attempts": len(stats),
+        "task": task, "episodes_requested": episodes, "episodes_stored": len(ok) + len(resumed),
+        "episodes_resumed": len(resumed), "attempts": len(stats),
         "expert_success_rate": len(ok) / max(1, len(stats)), "failures": fails,
         "mean_episode_length": float(np.mean([s["length"] for s in ok])) if ok else 0.0,
         "seconds_per_episode": float(np.mean([s["seconds"] for s in stats])) if stats else 0.0,
         "wall_seconds": time.perf_counter() - t0, "workers": workers, "store_size_before": before,
-        "seeds_stored": sorted(s["seed"] for s in ok), "env": env_cfg, "action_noise": {"std": noise, "prob": noise_prob},
+        "seeds_stored": sorted([*resumed, *(s["seed"] for s in ok)]), "env": env_cfg, "action_noise": {"std": noise, "prob": noise_prob},
     }
     atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=2))
     return summary
+
+
+def stored_seeds(store, task: str, seed_start: int = 0) -> list[int]:
+    """Seeds (>= seed_start) of the episodes of ``task`` already in ``store`` (from their ``metadata.seed``)."""
+    out = []
+    for i in store.episode_indices():
+        inf = store.info(i)
+        seed = inf.metadata.get("seed")
+        if inf.task == task and seed is not None and int(seed) >= seed_start:
+            out.append(int(seed))
+    return sorted(out)
 
 
 def main(args) -> int:

@@ -109,8 +109,10 @@ PRESETS = {
     # ~70-step episode (put_back_block) before the oldest (the cue) is folded into the summary mean.
     # fixed_point_iters=4: flags settle in ~3 passes; 16 made each post-warmup step ~2x slower on 2 cores.
     # chunk_discount=0.2: the executed first actions dominate L_act (noisy demonstrations; docs/stage3.md)
+    # subgoal_events=2: x~ predicts where the next two grasps/releases happen (our addition; put_back_block 70% with it
+    # against 10-17% without, the memory-less ablation 23%: docs/stage3.md "Subgoal targets")
     "cpu": MemoryConfig(token_dim=64, max_tokens=16, heads=2, attn_dim=64, gate_hidden=64, teacher_warmup_steps=500,
-                        fixed_point_iters=4, decoder_hidden=128, decoder_layers=2, chunk_discount=0.2),
+                        fixed_point_iters=4, decoder_hidden=128, decoder_layers=2, chunk_discount=0.2, subgoal_events=2),
     "paper": MemoryConfig(token_dim=256, max_tokens=16, heads=8, attn_dim=256, gate_hidden=256, teacher_warmup_steps=5000,
                           decoder_hidden=512, decoder_layers=2),
 }

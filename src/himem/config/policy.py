@@ -15,6 +15,9 @@ class PolicyConfig:
     text_kind: Literal["hash", "minilm"] = "hash"  # instruction encoder: hashed n-gram bag, or frozen MiniLM + projection (extra `text`)
     spatial_queries: int = 0  # Q instruction-conditioned queries attending over each view's feature map (0 = off; see models/encoder.py)
     spatial_stage: int = -2  # which ConvEncoder stage's map the spatial queries attend over (Python index into image_widths)
+    spatial_source: Literal["stage", "pixels"] = "stage"  # what the spatial queries (and memory.spatial_read) attend over:
+    #                                                        the spatial_stage feature map, or the frame's pixels keyed by
+    #                                                        colour (models/encoder.py PixelQuery; learns "which block" fast)
     planner: Literal["small", "qwen"] = "small"  # planner backbone: small transformer (CPU) or Qwen3-VL (extra `qwen`)
     planner_layers: int = 2  # small planner: transformer layers over the per-step tokens
     planner_heads: int = 4  # small planner: attention heads (must divide hidden_dim)
@@ -42,6 +45,8 @@ class PolicyConfig:
               f"expected a non-empty list of positive widths, got {list(self.image_widths)}")
         check(self.text_kind in ("hash", "minilm"), f"{w}.text_kind", f"expected 'hash' or 'minilm', got {self.text_kind!r}")
         check(self.spatial_queries >= 0, f"{w}.spatial_queries", f"expected >= 0 (0 = off), got {self.spatial_queries}")
+        check(self.spatial_source in ("stage", "pixels"), f"{w}.spatial_source",
+              f"expected 'stage' or 'pixels', got {self.spatial_source!r}")
         n = len(self.image_widths)
         check(-n <= self.spatial_stage < n, f"{w}.spatial_stage",
               f"expected an index into image_widths (length {n}): {-n}..{n - 1}, got {self.spatial_stage}")

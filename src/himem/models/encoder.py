@@ -63,6 +63,50 @@ class SpatialQuery(nn.Module):
         return (tok, att) if return_attention else tok
 
 
+class PixelQuery(nn.Module):
+    """Instruction- (or memory-) queried attention over the *pixels* of a view: images (N, 3, H, W), cond (N, D) -> (N, D).
+
+    The key of a pixel is a 1x1 conv of its RGB, so a query is a direction in colour space: "the blue block" is one
+    linear map from the instruction to a colour, found at every position at once, instead of a (colour, position)
+    conjunction learned from deep features. A learned per-view, per-query position bias lets a query ignore a fixed
+    distractor (the suite's red status lamp) or look at a fixed place (a cue's pedestal); a learned temperature lets it
+    sharpen onto a few pixels. Each query returns its soft-argmax (x, y) and the attended RGB. N = M * V with the view
+    index fastest (``images.flatten(0, 2)`` of (B, T, V, ...)). Measured on a grounding probe (regress the first grasp's
+    xy from the first frame, 800 pick_place layouts): 80% of held-out predictions within 3 cm after 10 epochs, 93%
+    after 40; the stage-map query and the plain encoder stayed at the mean (32%) for 30 epochs (docs/stage3.md).
+    """
+
+    def __init__(self, dim: int, queries: int, cameras: int, image_size: int, key_dim: int = 16):
+        super().__init__()
+        self.queries, self.key_dim, self.cameras = queries, key_dim, cameras
+        self.key = nn.Conv2d(3, key_dim, 1)  # per-pixel colour key
+        self.query = nn.Linear(dim, queries * key_dim)  # cond -> a colour direction per query (its bias: the fixed part)
+        self.pos = nn.Parameter(torch.zeros(cameras, queries, image_size * image_size))  # per-view position bias
+        self.log_scale = nn.Parameter(torch.tensor(1.0))  # attention temperature
+        self.out = nn.Sequential(nn.Linear(queries * 5, dim), nn.SiLU(), nn.Linear(dim, dim), nn.LayerNorm(dim))
+
+    def forward(self, images: Tensor, cond: Tensor, return_attention: bool = False):
+        N, _, h, w = images.shape
+        if N % self.cameras or h * w != self.pos.shape[-1]:
+            raise DataError(f"PixelQuery: expected (M*V, 3, H, W) with V={self.cameras} and H*W={self.pos.shape[-1]}, "
+                            f"got {tuple(images.shape)}")
+        pix = images.flatten(2)  # (N, 3, h*w)
+        q = self.query(cond).reshape(N, self.queries, self.key_dim)  # (N, Q, d_k)
+        # q . key(pixel) with a 1x1-conv key = (W_k^T q) . rgb + q . b_k: project the query into RGB instead of keying
+        # every pixel (same numbers, no (N, d_k, h*w) key map)
+        q_rgb = torch.einsum("nqd,dc->nqc", q, self.key.weight[:, :, 0, 0])  # (N, Q, 3)
+        logit = torch.einsum("nqc,ncp->nqp", q_rgb, pix) + (q @ self.key.bias)[..., None]  # (N, Q, h*w)
+        logit = logit * self.log_scale.exp() + self.pos.repeat(N // self.cameras, 1, 1)
+        att = logit.softmax(-1)  # (N, Q, h*w)
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=images.device), torch.linspace(-1, 1, w, device=images.device),
+                                indexing="ij")
+        grid = torch.stack([xs.flatten(), ys.flatten()], -1).to(images.dtype)  # (h*w, 2)
+        xy = att @ grid  # (N, Q, 2) soft-argmax position in [-1, 1]
+        rgb = torch.einsum("nqp,ncp->nqc", att, pix)  # (N, Q, 3) attended colour
+        tok = self.out(torch.cat([xy, rgb], -1).flatten(1))  # (N, D)
+        return (tok, att) if return_attention else tok
+
+
 class ObservationEncoder(nn.Module):
     def __init__(self, policy_cfg, cameras: int, proprio_dim: int, image_size: int):
         super().__init__()
@@ -74,8 +118,12 @@ class ObservationEncoder(nn.Module):
         self.proprio = nn.Sequential(nn.Linear(proprio_dim, d), nn.SiLU(), nn.Linear(d, d), nn.LayerNorm(d))
         self.text = TextEncoder(d, kind=policy_cfg.text_kind)
         self.spatial_stage = int(policy_cfg.spatial_stage)
-        self.spatial = (SpatialQuery(self.vision.stage_channels(self.spatial_stage), d, policy_cfg.spatial_queries)
-                        if policy_cfg.spatial_queries > 0 else None)
+        self.spatial_source = getattr(policy_cfg, "spatial_source", "stage")
+        self.spatial = None
+        if policy_cfg.spatial_queries > 0 and self.spatial_source == "pixels":
+            self.spatial = PixelQuery(d, policy_cfg.spatial_queries, cameras, image_size)
+        elif policy_cfg.spatial_queries > 0:
+            self.spatial = SpatialQuery(self.vision.stage_channels(self.spatial_stage), d, policy_cfg.spatial_queries)
         self.fuse = nn.Sequential(nn.Linear(self.num_tokens * d, d), nn.SiLU(), nn.Linear(d, d), nn.LayerNorm(d))
 
     @property
@@ -99,7 +147,11 @@ class ObservationEncoder(nn.Module):
             raise DataError(f"ObservationEncoder: expected {B} instructions (one per sequence), got {len(instructions)}")
         lang = self.text(list(instructions))  # (B, D)
         l = lang[:, None, None].expand(B, T, 1, self.dim)  # (B, T, 1, D)
-        v, fmap = self.vision.forward_with_map(images.flatten(0, 2), self.spatial_stage)  # (B*T*V, D), (B*T*V, C, h, w)
+        if self.spatial_source == "pixels":  # the spatial map is the frame itself
+            fmap = images.flatten(0, 2)  # (B*T*V, 3, H, W)
+            v = self.vision(fmap)  # (B*T*V, D)
+        else:
+            v, fmap = self.vision.forward_with_map(images.flatten(0, 2), self.spatial_stage)  # (B*T*V, D), (B*T*V, C, h, w)
         parts = []
         if self.spatial is not None:
             cond = lang[:, None].expand(B, T * self.cameras, self.dim).reshape(-1, self.dim)  # (B*T*V, D)

@@ -124,8 +124,10 @@ class HiMemWAM(nn.Module):
         self.memory = GatedMemory(cfg.memory, d, spec.skill_dim, spec.latent_dim) if cfg.memory.enabled else None
         self.spatial_read = None
         if cfg.memory.enabled and cfg.memory.spatial_read > 0:
-            ch = self.encoder.vision.stage_channels(cfg.policy.spatial_stage)
-            self.spatial_read = MemorySpatialRead(ch, d, cfg.memory.spatial_read, len(cfg.data.cameras))
+            pixels = getattr(cfg.policy, "spatial_source", "stage") == "pixels"
+            ch = 3 if pixels else self.encoder.vision.stage_channels(cfg.policy.spatial_stage)
+            self.spatial_read = MemorySpatialRead(ch, d, cfg.memory.spatial_read, len(cfg.data.cameras),
+                                                  pixels_of=cfg.data.image_size if pixels else 0)
         self.action_decoder = ActionDecoder(cfg.memory, spec.latent_dim, d, spec.action_dim, cfg.data.chunk)
         self.subgoal = None  # G(x~_t): positions at the next J gripper events (memory.subgoal_events; models/subgoal.py)
         if cfg.memory.subgoal_events > 0:

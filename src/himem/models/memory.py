@@ -311,12 +311,13 @@ class MemorySpatialRead(nn.Module):
     exactly what it would be without it, as with W_m.
     """
 
-    def __init__(self, channels: int, state_dim: int, queries: int, cameras: int):
+    def __init__(self, channels: int, state_dim: int, queries: int, cameras: int, pixels_of: int = 0):
         super().__init__()
-        from himem.models.encoder import SpatialQuery
+        from himem.models.encoder import PixelQuery, SpatialQuery
 
         self.d, self.cameras = state_dim, cameras
-        self.query = SpatialQuery(channels, state_dim, queries)
+        # pixels_of = image size: the map is the frame itself (policy.spatial_source=pixels), queried by colour
+        self.query = PixelQuery(state_dim, queries, cameras, pixels_of) if pixels_of else SpatialQuery(channels, state_dim, queries)
         self.out = nn.Linear(cameras * state_dim, state_dim)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
