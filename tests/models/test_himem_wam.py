@@ -181,7 +181,7 @@ def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_to
 
     from himem.models.himem_wam import HiMemWAM, ModelSpec
 
-    cfg = tiny_cfg(max_tokens=3, spatial_read=spatial_read)
+    cfg = tiny_cfg(max_tokens=3, spatial_read=spatial_read, fixed_point_iters=40)
     cfg.policy = dataclasses.replace(cfg.policy, planner_obs_tokens=obs_tokens, spatial_source=source)
     spec = ModelSpec(proprio_dim=3, action_dim=2, latent_dim=cfg.tokenizer.latent_dim, skill_dim=cfg.skills.skill_dim)
     torch.manual_seed(0)
