@@ -17,7 +17,7 @@ class PolicyConfig:
     spatial_stage: int = -2  # which ConvEncoder stage's map the spatial queries attend over (Python index into image_widths)
     spatial_source: Literal["stage", "pixels"] = "stage"  # what the spatial queries (and memory.spatial_read) attend over:
     #                                                        the spatial_stage feature map, or the frame's pixels keyed by
-    #                                                        colour (models/encoder.py PixelQuery; learns "which block" fast)
+    #                                                        colour (models/encoder.py PixelQuery; learns "which block" fast on a probe)
     planner: Literal["small", "qwen"] = "small"  # planner backbone: small transformer (CPU) or Qwen3-VL (extra `qwen`)
     planner_layers: int = 2  # small planner: transformer layers over the per-step tokens
     planner_heads: int = 4  # small planner: attention heads (must divide hidden_dim)

@@ -73,7 +73,9 @@ class PixelQuery(nn.Module):
     sharpen onto a few pixels. Each query returns its soft-argmax (x, y) and the attended RGB. N = M * V with the view
     index fastest (``images.flatten(0, 2)`` of (B, T, V, ...)). Measured on a grounding probe (regress the first grasp's
     xy from the first frame, 800 pick_place layouts): 80% of held-out predictions within 3 cm after 10 epochs, 93%
-    after 40; the stage-map query and the plain encoder stayed at the mean (32%) for 30 epochs (docs/stage3.md).
+    after 40; the stage-map query and the plain encoder stayed at the mean (32%) for 30 epochs. In the cpu quickstart
+    (200 layouts per task, mixed-task batches) it has not yet improved closed-loop grounding, so no preset turns it on
+    (docs/stage3.md "Fourth session").
     """
 
     def __init__(self, dim: int, queries: int, cameras: int, image_size: int, key_dim: int = 16):
