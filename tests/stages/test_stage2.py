@@ -130,3 +130,34 @@ def test_stage2_on_real_stage1_outputs_with_motion_loss(tmp_path):
     assert not any("flow_decoder" in k for k in model.state_dict())
     ck = stage2.train(cfg, run, progress=False)
     assert ck.parent == run / "stage2" / "checkpoints"
+
+
+def test_stage2_subgoal_loss_trains_the_head_stage3_starts_from(setup):
+    """policy.lambda_sub > 0: Stage II also fits the subgoal targets; Stage III loads its subgoal head by name."""
+    from himem.data.store import EpisodeStore
+    from himem.errors import ConfigError
+    from himem.stages import stage2, stage3
+
+    cfg, run, store = setup
+    with pytest.raises(ConfigError, match="memory.subgoal_events"):
+        stage2.LatentPolicy(apply_overrides(cfg, ["policy.lambda_sub=1.0"]), proprio_dim=4)
+    cfg = apply_overrides(cfg, ["policy.lambda_sub=1.0", "memory.subgoal_events=1", "memory.gripper_dims=1",
+                                "memory.position_dims=0,1"])
+    stage2.train(cfg, run, progress=False, stop_at=2)
+    state, _conf, _ = load_checkpoint(run / "stage2")
+    assert {k.split(".")[0] for k in state} == {"encoder", "planner", "executor", "subgoal"}
+    from torch.utils.data import default_collate
+
+    from himem.data.normalize import load_or_compute_stats
+    from himem.stages.stage1 import LatentSource
+
+    ds = stage2.policy_dataset(cfg, store, load_or_compute_stats(store), store.episode_indices(), LatentSource(run / "latents"),
+                               stage2.SkillLabelSource(run / "skills"))
+    pol = stage2.LatentPolicy(cfg, proprio_dim=4)
+    loss, metrics = pol(default_collate([ds[i] for i in range(4)]))
+    loss.backward()
+    assert metrics["subgoal"] > 0 and pol.subgoal.net[0].weight.grad.abs().sum() > 0
+    model = stage3.build_model(cfg, EpisodeStore(cfg.data.store))
+    keys = stage3.init_from_stage2(model, run / "stage2")
+    assert any(k.startswith("subgoal.") for k in keys)
+    torch.testing.assert_close(model.state_dict()["subgoal.net.0.weight"], state["subgoal.net.0.weight"])

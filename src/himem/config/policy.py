@@ -28,6 +28,8 @@ class PolicyConfig:
     lambda_h: float = 1.0  # Stage II weight of L_plan = MSE(zhat^h, zbar^h) (Eq. app_plan_loss)
     lambda_l: float = 1.0  # Stage II weight of L_exec = masked MSE of the K-step latent chunk (Eq. app_exec_loss)
     lambda_b: float = 0.5  # Stage II weight of L_bd = BCE(bhat, bbar) (Eq. app_bd_loss)
+    lambda_sub: float = 0.0  # Stage II weight of L_sub, the subgoal targets of memory.subgoal_events (needs it > 0); 0 = off
+    #                          (the paper's L_latent). Lets the encoder learn "where is the next grasp" on Stage II's windows
     boundary_pos_weight: float = 4.0  # BCE weight of positive (boundary) steps: boundaries are rare (about 1 in 10-20 steps)
     window: int = 0  # Stage II window length in steps (targets for the first window-K+1 steps); 0 = data.chunk + 7
     qwen_path: str = ""  # Qwen planner: local directory of Qwen3-VL-4B-Instruct (config, weights, tokenizer); never downloaded
@@ -57,7 +59,7 @@ class PolicyConfig:
         check(self.executor_hidden >= 1 and self.executor_layers >= 1, f"{w}.executor_hidden",
               f"expected executor_hidden >= 1 and executor_layers >= 1, got {self.executor_hidden}, {self.executor_layers}")
         check(self.executor_input in ("predicted", "target"), f"{w}.executor_input", f"expected 'predicted' or 'target', got {self.executor_input!r}")
-        for name in ("lambda_h", "lambda_l", "lambda_b"):
+        for name in ("lambda_h", "lambda_l", "lambda_b", "lambda_sub"):
             check(getattr(self, name) >= 0, f"{w}.{name}", f"expected >= 0, got {getattr(self, name)}")
         check(self.boundary_pos_weight > 0, f"{w}.boundary_pos_weight", f"expected > 0, got {self.boundary_pos_weight}")
         check(self.window >= 0, f"{w}.window", f"expected >= 0 (0 = data.chunk + 7), got {self.window}")

@@ -241,6 +241,16 @@ class LatentPolicy(nn.Module):
         self.encoder = ObservationEncoder(cfg.policy, V, proprio_dim, S_)
         self.planner = build_planner(cfg.policy, state_dim=d, skill_dim=d_h, proprio_dim=proprio_dim, cameras=V, image_size=S_)
         self.executor = Executor(cfg.policy, state_dim=d, skill_dim=d_h, latent_dim=d_l, chunk=self.K)
+        self.mcfg = cfg.memory
+        self.subgoal = None  # L_sub on Stage II's windows (policy.lambda_sub); Stage III starts from these weights
+        if cfg.policy.lambda_sub > 0:
+            from himem.errors import ConfigError
+            from himem.models.subgoal import SubgoalHead
+
+            if cfg.memory.subgoal_events < 1:
+                raise ConfigError(f"policy.lambda_sub={cfg.policy.lambda_sub} needs memory.subgoal_events >= 1 (which events "
+                                  "to predict); set memory.subgoal_events=2 or policy.lambda_sub=0")
+            self.subgoal = SubgoalHead(d, cfg.memory.subgoal_events, len(cfg.memory.position_dims), cfg.memory.gate_hidden)
 
     def forward(self, batch: dict) -> tuple[Tensor, dict]:
         from himem.data.sampler import chunk_targets
@@ -285,10 +295,20 @@ class LatentPolicy(nn.Module):
 
         p = self.pcfg
         loss = p.lambda_h * l_plan + p.lambda_l * l_exec + p.lambda_b * l_bd
+        extra = {}
+        if self.subgoal is not None:  # positions at the next J gripper events inside the window (models/subgoal.py)
+            from himem.models.subgoal import gripper_events, subgoal_targets
+
+            m = self.mcfg
+            ev = gripper_events(batch[C.ACTIONS][..., m.gripper_dims], batch[C.ACTIONS_MASK].bool() & pad)  # (B, L)
+            sub_t, sub_m = subgoal_targets(ev, proprio[..., m.position_dims].float(), W, m.subgoal_events)
+            l_sub = _masked_mean(((self.subgoal(x) - sub_t) ** 2).mean(-1), sub_m & pad[:, :W, None])
+            loss = loss + p.lambda_sub * l_sub
+            extra["subgoal"] = float(l_sub.detach())
         with torch.no_grad():
             acc = _masked_mean(((plan.b_logit > 0).float() == b_t).float(), m_b)
         return loss, {"plan": float(l_plan.detach()), "exec": float(l_exec.detach()), "bd": float(l_bd.detach()),
-                      "bd_acc": float(acc), "loss": float(loss.detach())}
+                      "bd_acc": float(acc), "loss": float(loss.detach())} | extra
 
 
 def policy_window(cfg) -> int:

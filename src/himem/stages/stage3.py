@@ -193,6 +193,8 @@ def init_from_stage2(model, stage2_dir: str | os.PathLike) -> list[str]:
     if bad:
         raise DataError(f"Stage II checkpoint {stage2_dir}: {bad[0]} has shape {tuple(take[bad[0]].shape)}, this model "
                         f"{tuple(own[bad[0]].shape)}; use the Stage II preset/overrides")
+    # the subgoal head too, when Stage II trained one of the same shape (policy.lambda_sub > 0)
+    take |= {k: v for k, v in state.items() if k.startswith("subgoal.") and k in own and own[k].shape == v.shape}
     model.load_state_dict({k: v for k, v in take.items() if k in own}, strict=False)
     return sorted(take)
 
