@@ -118,3 +118,17 @@ def make_batch(cfg, B: int = 2, L: int = 20, seed: int = 0, proprio_dim: int = 3
         C.BOUNDARY: b_bar * lat_mask,
         f"{C.BOUNDARY}_mask": lat_mask,
     }
+
+
+def fit(model, batch: dict, steps: int, metric: str, lr: float = 3e-3) -> list[float]:
+    """Adam on one fixed batch for ``steps`` optimizer steps (the warmup clock advancing); the metric per step."""
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    out = []
+    for i in range(steps):
+        model.on_step(i)
+        loss, metrics = model(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        out.append(metrics[metric].item())
+    return out

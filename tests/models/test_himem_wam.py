@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from himem_standins import make_batch, make_model, tiny_cfg
+from himem_standins import fit, make_batch, make_model, tiny_cfg
 
 from himem import constants as C
 from himem.errors import DataError
@@ -138,15 +138,7 @@ def test_loss_falls_on_a_tiny_problem(decoder):
     cfg = tiny_cfg(decoder=decoder, teacher_warmup_steps=1000)
     m = make_model(cfg)
     b = make_batch(cfg, B=2, L=16)
-    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
-    losses = []
-    for i in range(40):
-        m.on_step(i)
-        loss, metrics = m(b)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(metrics["loss/act"].item())
+    losses = fit(m, b, 40, "loss/act")
     assert losses[-1] < 0.5 * losses[0] if decoder == "deterministic" else losses[-1] < losses[0] - 1.0
 
 

@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from himem_standins import make_batch, make_model, tiny_cfg
+from himem_standins import fit, make_batch, make_model, tiny_cfg
 
 from himem import constants as C
 from himem.errors import ConfigError
@@ -66,16 +66,8 @@ def test_subgoal_loss_falls_and_reaches_the_memory_and_the_encoder():
     named = dict(m.named_parameters())
     for name in ("subgoal.net.0.weight", "memory.w_m.weight", "memory.token_net.0.weight", "encoder.img.weight"):
         assert named[name].grad is not None and named[name].grad.abs().sum() > 0, name
-    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
-    first = None
-    for i in range(40):
-        m.on_step(i)
-        loss, metrics = m(b)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        first = first if first is not None else metrics["loss/subgoal"].item()
-    assert metrics["loss/subgoal"].item() < 0.5 * first
+    losses = fit(m, b, 40, "loss/subgoal")
+    assert losses[-1] < 0.5 * losses[0]
 
 
 def test_subgoal_off_is_the_papers_loss_and_bad_dims_are_config_errors():
