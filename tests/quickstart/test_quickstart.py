@@ -33,11 +33,14 @@ def test_options_validate():
         QuickstartOptions(out="x", variants=("himem", "no_memroy"))
     with pytest.raises(ConfigError, match="must include himem and no_memory"):
         QuickstartOptions(out="x", variants=("himem",))
+    with pytest.raises(ConfigError, match="--parallel-variants"):
+        QuickstartOptions(out="x", parallel_variants=0)
 
 
 @pytest.mark.sim
 @pytest.mark.slow
 def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
+    """Every step, the four variants trained two at a time in worker processes (parallel_variants=2), then a resume."""
     opts = QuickstartOptions(out=tmp_path / "qs", preset="tiny", tasks=("observe_and_pick_up", "pick_place"),
                              variants=("himem", "no_memory", "no_stage2", "dense_history"), episodes=3,
                              eval_episodes=1, videos=1, workers=1, progress=False, cue_swap_layouts=1)

@@ -22,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cue-swap-layouts", type=int, default=8,
                    help="layouts of the cue-swap test per memory task and variant (does the policy use the cue?); 0 = off")
     p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
+    p.add_argument("--parallel-variants", type=int, default=2,
+                   help="Stage III variants trained at once, each in its own process (1 = one after the other)")
     p.add_argument("--full", action="store_true", help="every task and every ablation, 100 evaluation episodes (hours on a CPU)")
     p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
 
@@ -49,6 +51,7 @@ def main(args: argparse.Namespace) -> int:
         counts["eval_episodes"] = args.eval_episodes or 100
     opts = QuickstartOptions(
         out=Path(args.out), preset=args.preset, tasks=tasks, variants=variants, videos=args.videos, workers=args.workers,
+        parallel_variants=args.parallel_variants,
         cue_swap_layouts=args.cue_swap_layouts,
         overrides=list(args.overrides) + list(getattr(args, "extra_overrides", [])), **counts,
     )

@@ -54,6 +54,8 @@ class QuickstartOptions:
     videos: int = 2  # mp4 rollouts per task and variant
     cue_swap_layouts: int = 8  # layouts of the cue-swap test per memory task and variant (himem.eval.cue_swap); 0 = off
     workers: int = 2  # worker processes for collection and evaluation
+    parallel_variants: int = 2  # Stage III variants trained at once, each in its own process with cores / n threads
+    #                             (small convs gain little from a second thread: see the timing note in Pipeline.stage3)
     overrides: list[str] = field(default_factory=list)  # extra config overrides (key=value)
     progress: bool = True
 
@@ -67,6 +69,8 @@ class QuickstartOptions:
             raise ConfigError("--variants must include himem and no_memory (the report compares them)")
         if self.cue_swap_layouts < 0:
             raise ConfigError(f"--cue-swap-layouts must be >= 0 (0 = off), got {self.cue_swap_layouts}")
+        if self.parallel_variants < 1:
+            raise ConfigError(f"--parallel-variants must be >= 1, got {self.parallel_variants}")
         if self.episodes < 2 or self.eval_episodes < 1:
             raise ConfigError(f"--episodes must be >= 2 and --eval-episodes >= 1, got {self.episodes}, {self.eval_episodes}")
 
@@ -135,8 +139,30 @@ class Pipeline:
         self.step("stage2", lambda: str(stage2.train(self.cfg, self.run, resume=True, progress=self.o.progress)))
 
     def stage3(self) -> dict[str, str]:
+        """Train every Stage III variant; ``parallel_variants`` at a time, each in a spawned process.
+
+        On 2 cores a Stage III step of the cpu preset gains little from the second thread, so two variants side by
+        side with one thread each finish sooner than one after the other with two. Each finished variant leaves its
+        marker as it ends; a re-run resumes the unfinished ones from their checkpoints.
+        """
+        import multiprocessing as mp
+        import os
+
         from himem.quickstart.ablations import train_variant
 
+        todo = [v for v in self.o.variants if not (self.done / f"stage3_{v}").exists()]
+        par = min(self.o.parallel_variants, len(todo))
+        if par > 1:
+            threads = max(1, (self.cfg.train3.threads or os.cpu_count() or 1) // par)
+            cfg = apply_overrides(self.cfg, [f"train3.threads={threads}"])
+            _say(f"stage3: {', '.join(todo)}, {par} at a time ({threads} thread(s) each) ...")
+            with mp.get_context("spawn").Pool(par) as pool:
+                jobs = {v: pool.apply_async(_train_variant_job, (cfg, str(self.run), v, self.o.progress)) for v in todo}
+                for v, job in jobs.items():
+                    ck, seconds = job.get()
+                    self.timings[f"stage3_{v}"] = seconds
+                    atomic_write_text(self.done / f"stage3_{v}", json.dumps(ck))
+                    _say(f"stage3_{v}: finished in {seconds:.0f} s")
         out = {}
         for v in self.o.variants:
             out[v] = self.step(f"stage3_{v}", lambda v=v: str(train_variant(self.cfg, self.run, v, progress=self.o.progress)))
@@ -186,6 +212,17 @@ class Pipeline:
                 r = json.loads(path.read_text())
                 res[task][v] = {k: r[k] for k in ("layouts", "multi_cue_layouts", "mean_success", "cue_blind_bound")}
         return res
+
+
+def _train_variant_job(cfg: HiMemConfig, run: str, variant: str, progress: bool) -> tuple[str, float]:
+    """One Stage III variant in a worker process (Pipeline.stage3): (final checkpoint, seconds)."""
+    import torch
+
+    from himem.quickstart.ablations import train_variant
+
+    torch.set_flush_denormal(True)  # process-wide, as in Pipeline.__init__
+    t0 = time.time()
+    return str(train_variant(cfg, Path(run), variant, progress=progress)), time.time() - t0
 
 
 def run_quickstart(opts: QuickstartOptions) -> Path:
