@@ -165,6 +165,9 @@ class Pipeline:
                     _say(f"stage3_{v}: finished in {seconds:.0f} s")
         out = {}
         for v in self.o.variants:
+            if v in todo and par > 1:  # trained just now, side by side
+                out[v] = json.loads((self.done / f"stage3_{v}").read_text())
+                continue
             out[v] = self.step(f"stage3_{v}", lambda v=v: str(train_variant(self.cfg, self.run, v, progress=self.o.progress)))
         return out
 
