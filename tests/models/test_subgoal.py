@@ -58,7 +58,7 @@ def test_subgoal_loss_falls_and_reaches_the_memory_and_the_encoder():
     m = make_model(cfg)
     torch.nn.init.normal_(m.memory.w_m.weight, std=0.5)
     b = _batch(cfg, B=2, L=24)
-    loss, metrics = m(b)
+    _, metrics = m(b)
     assert "loss/subgoal" in metrics and metrics["loss/subgoal"] > 0
     out, tg, _ = m.run_parallel(b)  # L_sub alone reaches the read path, the written tokens and the encoder
     l_sub = ((m.subgoal(out.x_tilde) - tg["sub"]).pow(2).mean(-1) * tg["sub_mask"]).sum()
@@ -83,5 +83,5 @@ def test_no_memory_ablation_gets_the_same_subgoal_loss():
     cfg = _cfg()
     cfg.memory = type(cfg.memory)(**{**vars(cfg.memory), "enabled": False})
     m = make_model(cfg)
-    loss, metrics = m(_batch(cfg))
+    _, metrics = m(_batch(cfg))
     assert m.memory is None and metrics["loss/subgoal"] > 0
