@@ -22,6 +22,7 @@ import torch
 
 from himem import constants as C
 from himem.data.store import EpisodeStore
+from himem.models.subgoal import gripper_events
 from himem.policies.himem_policy import HiMemPolicy
 
 
@@ -41,7 +42,7 @@ def main() -> None:
         raise SystemExit(f"--event must be in 0..{m.cfg.memory.subgoal_events - 1} (memory.subgoal_events), got {a.event}")
     j = a.event
     store = EpisodeStore(a.store)
-    dims, gdim = list(m.cfg.memory.position_dims), m.cfg.memory.gripper_dims[0]
+    dims = list(m.cfg.memory.position_dims)
     errs: dict[tuple[str, str], list[float]] = collections.defaultdict(list)
     seen: collections.Counter = collections.Counter()
     for i in store.episode_indices():
@@ -49,9 +50,8 @@ def main() -> None:
         if seen[ep.task] >= a.episodes:
             continue
         seen[ep.task] += 1
-        g = ep.action[:, gdim]
-        span = float(g.max() - g.min())
-        events = [s for s in range(1, len(g)) if span > 1e-6 and abs(g[s] - g[s - 1]) > 0.5 * span]
+        grip = torch.from_numpy(ep.action[None, :, m.cfg.memory.gripper_dims])  # (1, T, G)
+        events = gripper_events(grip, torch.from_numpy(ep.action_mask)[None])[0].nonzero().flatten().tolist()
         pol.reset(0)
         preds = []
         with torch.no_grad():

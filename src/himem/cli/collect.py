@@ -177,11 +177,9 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
     next_seed, max_attempts = (max(resumed) + 1 if resumed else seed_start), 3 * todo
     bar = tqdm(total=episodes, initial=min(len(resumed), episodes), desc=f"collect {task}", unit="ep", disable=not progress)
     pool = None
-    if todo == 0:
-        workers = 1  # nothing left to collect: no worker pool
-    elif workers > 1:
+    if todo and workers > 1:
         pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(task, env_kwargs, str(store.root), (noise, noise_prob)))
-    else:
+    elif todo:
         _init(task, env_kwargs, str(store.root), (noise, noise_prob))
     try:
         while sum(s["success"] for s in stats) < todo and len(stats) < max_attempts:

@@ -45,10 +45,10 @@ from torch import Tensor, nn
 
 from himem import constants as C
 from himem.data.sampler import chunk_targets
-from himem.errors import ConfigError, DataError
+from himem.errors import DataError
 from himem.models.action_decoder import ActionDecoder, ActionOutput, masked_mean
 from himem.models.memory import GatedMemory, MemorySpatialRead, MemoryState, gate_loss, masked_mean_pool
-from himem.models.subgoal import SubgoalHead, gripper_events, subgoal_targets
+from himem.models.subgoal import SubgoalHead, batch_targets, check_dims
 
 OBS_FEATURES = "observation.features"  # (B, T, D) cached encoder output x_t (frozen encoder; see stage3.FeatureSource)
 OBS_FEATURE_TOKENS = "observation.feature_tokens"  # (B, T, N, D) cached encoder tokens (planner_obs_tokens)
@@ -132,12 +132,7 @@ class HiMemWAM(nn.Module):
         self.subgoal = None  # G(x~_t): positions at the next J gripper events (memory.subgoal_events; models/subgoal.py)
         if cfg.memory.subgoal_events > 0:
             m = cfg.memory
-            for name, dims, n, what in (("gripper_dims", m.gripper_dims, spec.action_dim, "action"),
-                                        ("position_dims", m.position_dims, spec.proprio_dim, "proprio")):
-                if max(dims) >= n:
-                    raise ConfigError(f"memory.{name}: index {max(dims)} is out of range for the store's {n}-dim {what}; "
-                                      f"set memory.{name} to the {what} dims of the gripper command / end-effector position "
-                                      f"(or memory.subgoal_events=0)")
+            check_dims(m, spec.action_dim, spec.proprio_dim)  # fail at build time, not at the first batch
             self.subgoal = SubgoalHead(d, m.subgoal_events, len(m.position_dims), m.gate_hidden)
         self.register_buffer("model_spec", spec.as_tensor())  # persisted: rebuild without the store
         if cfg.memory.freeze_encoder:
@@ -213,11 +208,9 @@ class HiMemWAM(nn.Module):
         step = pad[:, :W]  # (B, W) decision step inside the episode
         sub = {}
         if self.subgoal is not None:  # positions at the next J gripper events after t (models/subgoal.py)
-            m = self.mcfg
-            prop = _require(batch, C.OBS_PROPRIO, "proprio (the subgoal targets' positions)")
-            ev = gripper_events(batch[C.ACTIONS][..., m.gripper_dims], batch[C.ACTIONS_MASK].bool() & pad)  # (B, L)
-            sub_t, sub_m = subgoal_targets(ev, prop[..., m.position_dims], W, m.subgoal_events)  # (B,W,J,P), (B,W,J)
-            sub = {"sub": sub_t, "sub_mask": sub_m & step[..., None]}
+            _require(batch, C.OBS_PROPRIO, "proprio (the subgoal targets' positions)")
+            sub_t, sub_m = batch_targets(batch, self.mcfg, W, pad)  # (B, W, J, P), (B, W, J)
+            sub = {"sub": sub_t, "sub_mask": sub_m}
         return sub | {
             "W": W,
             "obs": {k: batch[k][:, :W] for k in (C.OBS_IMAGES, C.OBS_PROPRIO, OBS_FEATURES, OBS_FEATURE_TOKENS) if k in batch}

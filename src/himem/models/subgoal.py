@@ -23,6 +23,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from himem import constants as C
+from himem.errors import ConfigError
+
 
 def gripper_events(grip: Tensor, valid: Tensor) -> Tensor:
     """(B, L, G) gripper commands, (B, L) valid steps -> (B, L) bool: the command switches at s (vs s - 1).
@@ -59,6 +62,26 @@ def subgoal_targets(events: Tensor, position: Tensor, W: int, J: int) -> tuple[T
     pos = torch.cat([position, position[:, :1]], dim=1)  # (B, L+1, P): a harmless row for idx = L
     tgt = pos.gather(1, idx.reshape(B, -1, 1).expand(-1, -1, position.shape[-1])).reshape(B, W, J, -1)
     return tgt, mask
+
+
+def check_dims(mcfg, action_dim: int, proprio_dim: int) -> None:
+    """memory.gripper_dims / position_dims must index the store's action / proprio vectors (a one-line ConfigError)."""
+    for name, dims, n, what in (("gripper_dims", mcfg.gripper_dims, action_dim, "action"),
+                                ("position_dims", mcfg.position_dims, proprio_dim, "proprio")):
+        if max(dims) >= n:
+            raise ConfigError(f"memory.{name}: index {max(dims)} is out of range for the store's {n}-dim {what}; "
+                              f"set memory.{name} to the {what} dims of the gripper command / end-effector position "
+                              f"(or memory.subgoal_events=0)")
+
+
+def batch_targets(batch: dict, mcfg, W: int, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """A window batch (ACTIONS, ACTIONS_MASK, OBS_PROPRIO over L steps) -> subgoal targets (B, W, J, P), mask (B, W, J)
+    for its first W decision steps; ``valid`` (B, L) marks the steps inside the episode. Shared by Stage II and III."""
+    actions, proprio = batch[C.ACTIONS], batch[C.OBS_PROPRIO]
+    check_dims(mcfg, actions.shape[-1], proprio.shape[-1])
+    ev = gripper_events(actions[..., mcfg.gripper_dims], batch[C.ACTIONS_MASK].bool() & valid)  # (B, L)
+    tgt, mask = subgoal_targets(ev, proprio[..., mcfg.position_dims].float(), W, mcfg.subgoal_events)
+    return tgt, mask & valid[:, :W, None]
 
 
 class SubgoalHead(nn.Module):

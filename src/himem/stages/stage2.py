@@ -297,12 +297,10 @@ class LatentPolicy(nn.Module):
         loss = p.lambda_h * l_plan + p.lambda_l * l_exec + p.lambda_b * l_bd
         extra = {}
         if self.subgoal is not None:  # positions at the next J gripper events inside the window (models/subgoal.py)
-            from himem.models.subgoal import gripper_events, subgoal_targets
+            from himem.models.subgoal import batch_targets
 
-            m = self.mcfg
-            ev = gripper_events(batch[C.ACTIONS][..., m.gripper_dims], batch[C.ACTIONS_MASK].bool() & pad)  # (B, L)
-            sub_t, sub_m = subgoal_targets(ev, proprio[..., m.position_dims].float(), W, m.subgoal_events)
-            l_sub = _masked_mean(((self.subgoal(x) - sub_t) ** 2).mean(-1), sub_m & pad[:, :W, None])
+            sub_t, sub_m = batch_targets(batch, self.mcfg, W, pad)  # (B, W, J, P), (B, W, J)
+            l_sub = _masked_mean(((self.subgoal(x) - sub_t) ** 2).mean(-1), sub_m)
             loss = loss + p.lambda_sub * l_sub
             extra["subgoal"] = float(l_sub.detach())
         with torch.no_grad():
