@@ -1,4 +1,4 @@
-"""Minimal stand-ins for the Stage II encoder / planner / executor (same signatures as /tmp/contracts.md) and a
+"""Minimal stand-ins for the Stage II encoder / planner / executor (the signatures of himem.models.himem_wam.default_submodules) and a
 synthetic Stage III window batch, shared by the Stage III tests (models, policies, stages).
 
 The stand-ins are per step (no mixing over time), as the contract requires of the real modules.
@@ -31,7 +31,7 @@ class StandInEncoder(nn.Module):
         self.prop = nn.Linear(proprio_dim, d)
         self.text = nn.Embedding(64, d)
 
-    def forward(self, images, proprio, instructions):
+    def forward(self, images, proprio, instructions, mask=None):  # mask: an optimisation, ignored
         B, T, V = images.shape[:3]
         im = torch.nn.functional.adaptive_avg_pool2d(images.reshape(B * T * V, 3, *images.shape[-2:]), self.pool)
         h = self.img(im.reshape(B, T, -1)) + self.prop(proprio)

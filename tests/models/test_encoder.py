@@ -87,6 +87,34 @@ def test_encoder_tokens_and_gradients(queries, source):
         assert torch.equal(enc.encode(imgs, torch.randn(1, 2, 3), ["x"]).spatial_map, imgs)
 
 
+@pytest.mark.parametrize(("queries", "source"), [(0, "stage"), (2, "stage"), (2, "pixels")])
+def test_encoder_mask_skips_padded_frames_without_changing_real_steps(queries, source):
+    torch.manual_seed(0)
+    enc = ObservationEncoder(_cfg(spatial_queries=queries, spatial_source=source), cameras=2, proprio_dim=3, image_size=16)
+    imgs, prop, instr = torch.rand(2, 4, 2, 3, 16, 16), torch.randn(2, 4, 3), ["pick the red block", "pick the blue block"]
+    mask = torch.tensor([[True, True, True, True], [True, True, False, False]])  # the second episode ends after 2 steps
+    calls = []
+    hook = enc.vision.stages[0].register_forward_hook(lambda m, inp, out: calls.append(inp[0].shape[0]))
+    full, masked = enc.encode(imgs, prop, instr), enc.encode(imgs, prop, instr, mask=mask)
+    hook.remove()
+    assert calls == [16, 12]  # 2 x 4 steps x 2 views, then the 6 real steps x 2 views
+    for a, b in ((full.x, masked.x), (full.tokens, masked.tokens), (full.spatial_map, masked.spatial_map)):
+        torch.testing.assert_close(a[mask], b[mask])
+    if source == "stage":
+        assert masked.spatial_map[~mask].abs().sum() == 0  # padded frames were never encoded
+    # the same gradients from a loss on the real steps
+    w = torch.randn_like(full.x)
+    g_full = torch.autograd.grad((full.x * w)[mask].sum(), list(enc.parameters()), allow_unused=True)
+    g_mask = torch.autograd.grad((masked.x * w)[mask].sum(), list(enc.parameters()), allow_unused=True)
+    for a, b in zip(g_full, g_mask, strict=True):
+        if a is not None:
+            torch.testing.assert_close(a, b)
+    x_all = enc(imgs, prop, instr, mask=torch.ones(2, 4, dtype=torch.bool))  # all real: the plain call
+    torch.testing.assert_close(x_all, full.x)
+    with pytest.raises(DataError, match="mask must be"):
+        enc(imgs, prop, instr, mask=mask[:, :3])
+
+
 def test_spatial_stage_is_validated():
     with pytest.raises(ConfigError, match="policy.spatial_stage"):
         _cfg(spatial_queries=1, spatial_stage=2)

@@ -14,11 +14,14 @@ def visible_memory(model, std=0.5):
     return model
 
 
-def assert_outputs_equal(p, s, atol=1e-5):
-    torch.testing.assert_close(p.act.actions, s.act.actions, atol=atol, rtol=1e-4)
-    torch.testing.assert_close(p.x_tilde, s.x_tilde, atol=atol, rtol=1e-4)
-    torch.testing.assert_close(p.z_l, s.z_l, atol=atol, rtol=1e-4)
-    torch.testing.assert_close(p.write_logit, s.write_logit, atol=atol, rtol=1e-4)
+def assert_outputs_equal(p, s, atol=1e-5, step=None):
+    """Parallel == sequential; ``step`` (B, W): compare per-step outputs on the steps inside the episode only (the real
+    encoder skips padded frames in the parallel pass, the step-by-step reference encodes them)."""
+    sel = (lambda t: t) if step is None else (lambda t: t[step])
+    torch.testing.assert_close(sel(p.act.actions), sel(s.act.actions), atol=atol, rtol=1e-4)
+    torch.testing.assert_close(sel(p.x_tilde), sel(s.x_tilde), atol=atol, rtol=1e-4)
+    torch.testing.assert_close(sel(p.z_l), sel(s.z_l), atol=atol, rtol=1e-4)
+    torch.testing.assert_close(sel(p.write_logit), sel(s.write_logit), atol=atol, rtol=1e-4)
     assert torch.equal(p.written, s.written)
     assert torch.equal(p.bank_size, s.bank_size)
 
@@ -183,10 +186,11 @@ def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_to
     b = make_batch(cfg, B=2, L=20, valid=[20, 13], boundary_every=2)
     with torch.no_grad():
         for teacher in (True, False):
-            p, _, stats = m.run_parallel(b, teacher=teacher)
+            p, tg, stats = m.run_parallel(b, teacher=teacher)
             s, _ = m.run_sequential(b, teacher=teacher)
             assert stats.get("mem/unconverged", torch.tensor(0.0)).item() == 0.0
-            assert_outputs_equal(p, s, atol=1e-4)
+            assert_outputs_equal(p, s, atol=1e-4, step=tg["step"])
+            torch.testing.assert_close(m.loss(p, tg)[0], m.loss(s, tg)[0], atol=1e-4, rtol=1e-4)  # padding never counts
         b2 = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in b.items()}
         b2[C.OBS_IMAGES][:, 8:] = torch.rand_like(b2[C.OBS_IMAGES][:, 8:])
         p2, _, _ = m.run_parallel(b2, teacher=False)

@@ -132,13 +132,21 @@ class ObservationEncoder(nn.Module):
     def num_tokens(self) -> int:
         return (2 if self.spatial is not None else 1) * self.cameras + 2
 
-    def forward(self, images: Tensor, proprio: Tensor, instructions: list[str], return_tokens: bool = False):
+    def forward(self, images: Tensor, proprio: Tensor, instructions: list[str], return_tokens: bool = False,
+                mask: Tensor | None = None):
         """images (B, T, V, 3, H, W) in [0, 1], proprio (B, T, P), instructions len B -> x (B, T, D) [, tokens (B, T, N, D)]."""
-        out = self.encode(images, proprio, instructions)
+        out = self.encode(images, proprio, instructions, mask=mask)
         return (out.x, out.tokens) if return_tokens else out.x
 
-    def encode(self, images: Tensor, proprio: Tensor, instructions: list[str]) -> EncoderOutput:
-        """Everything the encoder computes: x (B, T, D), tokens (B, T, N, D), the spatial-stage map (B, T, V, C, h, w)."""
+    def encode(self, images: Tensor, proprio: Tensor, instructions: list[str], mask: Tensor | None = None) -> EncoderOutput:
+        """Everything the encoder computes: x (B, T, D), tokens (B, T, N, D), the spatial-stage map (B, T, V, C, h, w).
+
+        ``mask`` (B, T) bool, optional: the steps that lie inside the episode. The frames of the other (padded) steps
+        skip the ConvEncoder and the spatial query, whose outputs there are zeros; every step is encoded on its own,
+        so the outputs at the masked-in steps are exactly those of the unmasked call (tested). Whole-episode batches
+        are padded to their longest episode, so this saves the padded share of the conv work (~15% in the cpu
+        quickstart's Stage III).
+        """
         if images.ndim != 6 or images.shape[2] != self.cameras:
             raise DataError(f"ObservationEncoder: images must be (B, T, V={self.cameras}, 3, H, W), got {tuple(images.shape)}; "
                             "data.cameras must list the views the policy was built with")
@@ -149,15 +157,29 @@ class ObservationEncoder(nn.Module):
             raise DataError(f"ObservationEncoder: expected {B} instructions (one per sequence), got {len(instructions)}")
         lang = self.text(list(instructions))  # (B, D)
         l = lang[:, None, None].expand(B, T, 1, self.dim)  # (B, T, 1, D)
+        frames = images.flatten(0, 2)  # (B*T*V, 3, H, W), the view index fastest
+        keep = None  # indices of the frames that are encoded (None: all)
+        if mask is not None:
+            if mask.shape != (B, T):
+                raise DataError(f"ObservationEncoder: mask must be (B={B}, T={T}), got {tuple(mask.shape)}")
+            if not bool(mask.all()):
+                keep = mask.bool().reshape(B * T, 1).expand(B * T, self.cameras).reshape(-1).nonzero().squeeze(1)  # (n,)
+                frames = frames[keep]  # (n, 3, H, W)
+
+        def scatter(t: Tensor) -> Tensor:  # (n, ...) -> (B*T*V, ...), zeros at the frames not encoded
+            return t if keep is None else t.new_zeros((B * T * self.cameras, *t.shape[1:])).index_copy(0, keep, t)
+
         if self.spatial_source == "pixels":  # the spatial map is the frame itself
-            fmap = images.flatten(0, 2)  # (B*T*V, 3, H, W)
-            v = self.vision(fmap)  # (B*T*V, D)
+            fmap = frames
+            v = self.vision(fmap)  # (n, D)
         else:
-            v, fmap = self.vision.forward_with_map(images.flatten(0, 2), self.spatial_stage)  # (B*T*V, D), (B*T*V, C, h, w)
+            v, fmap = self.vision.forward_with_map(frames, self.spatial_stage)  # (n, D), (n, C, h, w)
         parts = []
         if self.spatial is not None:
             cond = lang[:, None].expand(B, T * self.cameras, self.dim).reshape(-1, self.dim)  # (B*T*V, D)
-            parts = [self.spatial(fmap, cond).reshape(B, T, self.cameras, self.dim) + self.view_emb]  # (B, T, V, D)
+            cond = cond if keep is None else cond[keep]  # (n, D)
+            parts = [scatter(self.spatial(fmap, cond)).reshape(B, T, self.cameras, self.dim) + self.view_emb]  # (B, T, V, D)
+        v, fmap = scatter(v), (images.flatten(0, 2) if self.spatial_source == "pixels" else scatter(fmap))
         v = v.reshape(B, T, self.cameras, self.dim) + self.view_emb  # (B, T, V, D)
         p = self.proprio(proprio.float())[:, :, None]  # (B, T, 1, D)
         tokens = torch.cat([v, *parts, p, l], dim=2)  # (B, T, N, D)

@@ -91,7 +91,13 @@ class PassOutput:
 
 
 def default_submodules(cfg, spec: ModelSpec) -> dict[str, nn.Module]:
-    """encoder / planner / executor from the Stage II modules (contract in /tmp/contracts.md)."""
+    """encoder / planner / executor from the Stage II modules. A replacement (``submodules_fn``) keeps their signatures:
+
+    - ``encoder(images (B, T, V, 3, H, W), proprio (B, T, P), instructions [B], mask=None) -> x (B, T, D)``, per step
+      (no mixing over time); ``mask`` (B, T) marks the steps inside the episode and may be ignored;
+    - ``planner(x_tilde (B, T, D), c_m (B, T, D), obs) -> .z_h (B, T, D_h), .b_logit (B, T)``;
+    - ``executor(x_tilde (B, T, D), z_h (B, T, D_h)) -> Z^l chunk (B, T, K, D_l)``.
+    """
     from himem.models.encoder import ObservationEncoder
     from himem.models.executor import Executor
     from himem.models.planner import build_planner
@@ -224,10 +230,11 @@ class HiMemWAM(nn.Module):
             "b_mask": batch[f"{C.BOUNDARY}_mask"].bool()[:, :W] & step,
         }
 
-    def encode(self, obs: dict) -> Tensor:
+    def encode(self, obs: dict, mask: Tensor | None = None) -> Tensor:
         """x = E(o, p, l): (B, T, D). With policy.planner_obs_tokens the encoder tokens are added to obs for the planner.
 
-        Cached features (obs[OBS_FEATURES], frozen encoder only) are used as they are.
+        Cached features (obs[OBS_FEATURES], frozen encoder only) are used as they are. ``mask`` (B, T): the steps inside
+        the episode; padded steps skip the conv encoder (ObservationEncoder.encode), nothing at a real step changes.
         """
         if OBS_FEATURES in obs:
             if not self.mcfg.freeze_encoder:
@@ -243,27 +250,27 @@ class HiMemWAM(nn.Module):
             return obs[OBS_FEATURES]
         if self.mcfg.freeze_encoder:
             with torch.no_grad():
-                return self._encode(obs)
-        return self._encode(obs)
+                return self._encode(obs, mask)
+        return self._encode(obs, mask)
 
-    def _encode(self, obs: dict) -> Tensor:
+    def _encode(self, obs: dict, mask: Tensor | None = None) -> Tensor:
         want_tokens = getattr(self.cfg.policy, "planner_obs_tokens", False)
         if want_tokens or self.spatial_read is not None:
             from himem.models.planner import OBS_TOKENS
 
-            enc = self.encoder.encode(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]))
+            enc = self.encoder.encode(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask)
             if want_tokens:
                 obs[OBS_TOKENS] = enc.tokens  # (B, T, N, D)
             if self.spatial_read is not None:
                 obs[OBS_SPATIAL_MAP] = enc.spatial_map  # (B, T, V, C, h, w)
             return enc.x
-        return self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]))  # (B, T, D)
+        return self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask)  # (B, T, D)
 
     # ---- parallel training pass ---------------------------------------------------------------------------------
     def run_parallel(self, batch: dict, teacher: bool | None = None) -> tuple[PassOutput, dict, dict[str, Tensor]]:
         tg = self._targets(batch)
         teacher = self.teacher_forcing if teacher is None else teacher
-        x = self.encode(tg["obs"])  # (B, W, D)
+        x = self.encode(tg["obs"], mask=tg["step"])  # (B, W, D); padded steps skip the conv encoder
         stats: dict[str, Tensor] = {}
         if self.memory is None:
             return self._no_memory_pass(x, tg["obs"]), tg, stats

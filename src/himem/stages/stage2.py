@@ -267,7 +267,8 @@ class LatentPolicy(nn.Module):
             raise DataError(f"LatentPolicy: window of {L} steps is shorter than chunk K={self.K}; set policy.window >= data.chunk")
         pad = batch[C.PAD_MASK].bool()  # (B, L)
         instr = list(batch[C.OBS_INSTRUCTION])
-        x, tokens = self.encoder(images[:, :W], proprio[:, :W], instr, return_tokens=True)  # (B, W, D), (B, W, N, D)
+        # padded steps skip the conv encoder (their outputs are masked out of every loss)
+        x, tokens = self.encoder(images[:, :W], proprio[:, :W], instr, return_tokens=True, mask=pad[:, :W])  # (B, W, D), (B, W, N, D)
         c_m = torch.zeros_like(x)  # memory disabled in Stage II: c^m = 0, x~ = x
         obs = {OBS_TOKENS: tokens, C.OBS_IMAGES: images[:, :W], C.OBS_PROPRIO: proprio[:, :W], C.OBS_INSTRUCTION: instr}
         plan = self.planner(x, c_m, obs)  # z_h (B, W, D_h), b_logit (B, W)
