@@ -43,7 +43,7 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
     """Every step, the four variants trained two at a time in worker processes (parallel_variants=2), then a resume."""
     opts = QuickstartOptions(out=tmp_path / "qs", preset="tiny", tasks=("observe_and_pick_up", "pick_place"),
                              variants=("himem", "no_memory", "no_stage2", "dense_history"), episodes=3,
-                             eval_episodes=1, videos=1, workers=1, progress=False, cue_swap_layouts=1)
+                             eval_episodes=1, videos=1, workers=2, progress=False, cue_swap_layouts=1)
     report = run_quickstart(opts)
     res = json.loads((tmp_path / "qs" / "results.json").read_text())
     assert set(res["tasks"]) == {"observe_and_pick_up", "pick_place"}
@@ -64,6 +64,44 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
     run_quickstart(opts)
     again = json.loads((tmp_path / "qs" / "results.json").read_text())
     assert again["tasks"] == res["tasks"]
+
+
+class _FakeJob:
+    """An AsyncResult stand-in that becomes ready after ``polls`` calls of ready()."""
+
+    def __init__(self, polls, value, log=None, name=None):
+        self.polls, self.value, self.log, self.name = polls, value, log, name
+
+    def ready(self):
+        self.polls -= 1
+        return self.polls < 0
+
+    def get(self):
+        if self.log is not None:
+            self.log.append(f"done {self.name}")
+        return self.value
+
+
+def test_a_free_worker_evaluates_a_finished_variant_while_others_train():
+    from himem.quickstart.run import overlap_training_and_eval
+
+    log = []
+    training = {"himem": _FakeJob(10, ("ck_h", 10.0), log, "train himem"), "no_memory": _FakeJob(1, ("ck_n", 1.0), log, "train no_memory"),
+                "no_stage2": _FakeJob(3, ("ck_s", 3.0), log, "train no_stage2")}
+
+    def start_eval(v, ck):
+        log.append(f"eval {v} {ck}")
+        return None if v == "no_stage2" else _FakeJob(2, {f"eval_{v}": 2.0}, log, f"eval {v}")
+
+    timings = overlap_training_and_eval(training, lambda v, r: log.append(f"trained {v} {r[1]}"), start_eval, workers=2, poll=0)
+    # 3 variants on 2 workers: no_memory's finish frees no worker (no_stage2 was queued behind it), no_stage2's does;
+    # no_memory is evaluated first (finished first), then no_stage2 (nothing left to evaluate); himem, the last to
+    # train, is left for run_units
+    assert log.index("trained no_memory 1.0") < log.index("trained no_stage2 3.0") < log.index("eval no_memory ck_n")
+    assert log.index("eval no_memory ck_n") < log.index("done eval no_memory") < log.index("eval no_stage2 ck_s") < log.index("trained himem 10.0")
+    assert "eval no_stage2 ck_s" in log and not any(x.startswith("eval himem") for x in log)
+    assert timings == {"eval_no_memory": 2.0}
+    assert overlap_training_and_eval({"himem": _FakeJob(0, ("ck", 0.0))}, lambda v, r: None, start_eval, workers=2, poll=0) == {}
 
 
 def test_results_table_means():

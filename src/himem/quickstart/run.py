@@ -143,7 +143,9 @@ class Pipeline:
 
         On 2 cores a Stage III step of the cpu preset gains little from the second thread, so two variants side by
         side with one thread each finish sooner than one after the other with two. Each finished variant leaves its
-        marker as it ends; a re-run resumes the unfinished ones from their checkpoints.
+        marker as it ends; a re-run resumes the unfinished ones from their checkpoints. A worker that would idle
+        while the other variants still train evaluates a finished variant instead (its eval / cue-swap units, one
+        thread, the same markers and files as ``run_units``): in the default run no_memory finishes ~3 min before himem.
         """
         import multiprocessing as mp
         import os
@@ -157,12 +159,22 @@ class Pipeline:
             cfg = apply_overrides(self.cfg, [f"train3.threads={threads}"])
             _say(f"stage3: {', '.join(todo)}, {par} at a time ({threads} thread(s) each) ...")
             with mp.get_context("spawn").Pool(par) as pool:
-                jobs = {v: pool.apply_async(_train_variant_job, (cfg, str(self.run), v, self.o.progress)) for v in todo}
-                for v, job in jobs.items():
-                    ck, seconds = job.get()
+                training = {v: pool.apply_async(_train_variant_job, (cfg, str(self.run), v, self.o.progress)) for v in todo}
+
+                def trained(v: str, result: tuple[str, float]) -> None:
+                    ck, seconds = result
                     self.timings[f"stage3_{v}"] = seconds
                     atomic_write_text(self.done / f"stage3_{v}", json.dumps(ck))
                     _say(f"stage3_{v}: finished in {seconds:.0f} s")
+
+                def start_eval(v: str, ck: str):
+                    units = [u for u in self.eval_units({v: ck}) if not (self.done / u[0]).exists()]
+                    if not units:
+                        return None
+                    _say(f"stage3: evaluating {v} on the free worker beside the training of the others")
+                    return pool.apply_async(_units_job, (self.o, units))
+
+                self.timings.update(overlap_training_and_eval(training, trained, start_eval, par))
         out = {}
         for v in self.o.variants:
             if v in todo and par > 1:  # trained just now, side by side
@@ -171,50 +183,105 @@ class Pipeline:
             out[v] = self.step(f"stage3_{v}", lambda v=v: str(train_variant(self.cfg, self.run, v, progress=self.o.progress)))
         return out
 
-    def evaluate(self, ckpts: dict[str, str]) -> dict[str, dict[str, dict]]:
-        from himem.eval import evaluate
-
-        res: dict[str, dict[str, dict]] = {}
-        for task in self.o.tasks:
-            res[task] = {}
-            for v, ck in ckpts.items():
-                path = self.out / "eval" / f"{task}__{v}.json"
-
-                def run(task=task, v=v, ck=ck, path=path):
-                    r = evaluate(ck, task, self.o.eval_episodes, workers=self.o.workers, videos=self.o.videos,
-                                 video_dir=self.out / "videos" / f"{task}__{v}", trace=True, progress=self.o.progress,
-                                 image_size=self.image_size)
-                    atomic_write_text(path, json.dumps(r, indent=2, default=str))
-                    return str(path)
-
-                self.step(f"eval_{task}__{v}", run)
-                res[task][v] = json.loads(path.read_text())
-        return res
-
-    def cue_swap(self, ckpts: dict[str, str]) -> dict[str, dict[str, dict]]:
-        """The cue-swap test on every memory task: does the policy use the cue at all (himem.eval.cue_swap)."""
+    # ---- evaluation: units of (marker, kind, task, variant, checkpoint) -------------------------------------------
+    def eval_units(self, ckpts: dict[str, str]) -> list[tuple[str, str, str, str, str]]:
+        """Every evaluation the report needs: closed-loop eval of each task and variant, then the cue-swap test of each
+        memory task and variant (``himem.eval.cue_swap``, skipped with cue_swap_layouts = 0)."""
         from himem.envs import TASKS
+
+        units = [(f"eval_{t}__{v}", "eval", t, v, ck) for t in self.o.tasks for v, ck in ckpts.items()]
+        if self.o.cue_swap_layouts:
+            units += [(f"cue_swap_{t}__{v}", "cue_swap", t, v, ck) for t in self.o.tasks
+                      if TASKS[t]["memory"] != "markov" for v, ck in ckpts.items()]
+        return units
+
+    def _result_path(self, kind: str, task: str, variant: str) -> Path:
+        return self.out / "eval" / f"{'' if kind == 'eval' else 'cue_swap_'}{task}__{variant}.json"
+
+    def run_unit(self, unit: tuple[str, str, str, str, str], workers: int) -> None:
+        from himem.eval import evaluate
         from himem.eval.cue_swap import cue_swap
 
-        res: dict[str, dict[str, dict]] = {}
+        name, kind, task, v, ck = unit
+        path = self._result_path(kind, task, v)
+
+        def run():
+            if kind == "eval":
+                r = evaluate(ck, task, self.o.eval_episodes, workers=workers, videos=self.o.videos,
+                             video_dir=self.out / "videos" / f"{task}__{v}", trace=True, progress=self.o.progress,
+                             image_size=self.image_size)
+            else:
+                r = cue_swap(ck, task, layouts=self.o.cue_swap_layouts, image_size=self.image_size, progress=self.o.progress)
+            atomic_write_text(path, json.dumps(r, indent=2, default=str))
+            return str(path)
+
+        self.step(name, run)
+
+    def run_units(self, units: list[tuple[str, str, str, str, str]]) -> None:
+        """Run the unfinished units: with ``workers`` > 1 as that many single-thread processes, one unit each at a time
+        (a unit's episodes run in one process; the cue-swap test has no workers of its own), else here, one by one."""
+        import multiprocessing as mp
+
+        todo = [u for u in units if not (self.done / u[0]).exists()]
+        n = min(self.o.workers, len(todo))
+        if n <= 1:
+            for u in todo:
+                self.run_unit(u, workers=self.o.workers)
+            return
+        _say(f"evaluate: {len(todo)} units, {n} at a time ...")
+        with mp.get_context("spawn").Pool(n) as pool:
+            for job in [pool.apply_async(_units_job, (self.o, [u])) for u in todo]:
+                self.timings.update(job.get())
+
+    def evaluate(self, ckpts: dict[str, str]) -> dict[str, dict[str, dict]]:
+        """{task: {variant: eval result}} (runs the units still missing)."""
+        self.run_units(self.eval_units(ckpts))
+        return {t: {v: json.loads(self._result_path("eval", t, v).read_text()) for v in ckpts} for t in self.o.tasks}
+
+    def cue_swap(self, ckpts: dict[str, str]) -> dict[str, dict[str, dict]]:
+        """{memory task: {variant: cue-swap summary}}: does the policy use the cue at all (himem.eval.cue_swap)."""
+        from himem.envs import TASKS
+
         if self.o.cue_swap_layouts == 0:
-            return res
-        for task in self.o.tasks:
-            if TASKS[task]["memory"] == "markov":
-                continue
-            res[task] = {}
-            for v, ck in ckpts.items():
-                path = self.out / "eval" / f"cue_swap_{task}__{v}.json"
+            return {}
+        self.run_units(self.eval_units(ckpts))
+        keys = ("layouts", "multi_cue_layouts", "mean_success", "cue_blind_bound")
+        return {t: {v: {k: r[k] for k in keys} for v in ckpts
+                    for r in [json.loads(self._result_path("cue_swap", t, v).read_text())]}
+                for t in self.o.tasks if TASKS[t]["memory"] != "markov"}
 
-                def run(task=task, ck=ck, path=path):
-                    r = cue_swap(ck, task, layouts=self.o.cue_swap_layouts, image_size=self.image_size, progress=self.o.progress)
-                    atomic_write_text(path, json.dumps(r, indent=2, default=str))
-                    return str(path)
 
-                self.step(f"cue_swap_{task}__{v}", run)
-                r = json.loads(path.read_text())
-                res[task][v] = {k: r[k] for k in ("layouts", "multi_cue_layouts", "mean_success", "cue_blind_bound")}
-        return res
+def overlap_training_and_eval(training: dict, on_trained: Callable[[str, Any], None], start_eval: Callable[[str, str], Any],
+                              workers: int, poll: float = 0.2) -> dict[str, float]:
+    """Wait for the training jobs ({variant: async result of (checkpoint, seconds)}, queued in a pool of ``workers``).
+
+    Whenever fewer than ``workers`` jobs are unfinished (training, queued or evaluating) while some variant still
+    trains, a finished variant's evaluation starts on the free worker (``start_eval(variant, checkpoint)`` -> an async
+    result of {marker: seconds}, or None when nothing is left to evaluate). Returns when every training job and
+    every evaluation started here has finished, with the evaluations' timings. Jobs are anything with
+    ``ready()`` / ``get()`` (multiprocessing's AsyncResult).
+    """
+    training = dict(training)
+    finished: list[tuple[str, str]] = []  # trained variants not yet handed to a worker for evaluation
+    evaluating: list = []
+    timings: dict[str, float] = {}
+    while training or evaluating:
+        for v, job in list(training.items()):
+            if job.ready():
+                result = job.get()
+                del training[v]
+                on_trained(v, result)
+                finished.append((v, result[0]))
+        for job in [j for j in evaluating if j.ready()]:
+            timings.update(job.get())
+            evaluating.remove(job)
+        while finished and training and len(training) + len(evaluating) < workers:
+            job = start_eval(*finished.pop(0))
+            if job is not None:
+                evaluating.append(job)
+        if training or evaluating:
+            time.sleep(poll)
+    return timings
 
 
 def _train_variant_job(cfg: HiMemConfig, run: str, variant: str, progress: bool) -> tuple[str, float]:
@@ -226,6 +293,17 @@ def _train_variant_job(cfg: HiMemConfig, run: str, variant: str, progress: bool)
     torch.set_flush_denormal(True)  # process-wide, as in Pipeline.__init__
     t0 = time.time()
     return str(train_variant(cfg, Path(run), variant, progress=progress)), time.time() - t0
+
+
+def _units_job(opts: QuickstartOptions, units: list) -> dict[str, float]:
+    """Evaluation units in a worker process, one thread (Pipeline.stage3 / run_units): {marker: seconds}."""
+    import torch
+
+    torch.set_num_threads(1)
+    p = Pipeline(opts)  # sets the denormal flush; same directories and markers as the parent
+    for u in units:
+        p.run_unit(u, workers=1)
+    return p.timings
 
 
 def run_quickstart(opts: QuickstartOptions) -> Path:
