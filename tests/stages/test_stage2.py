@@ -161,3 +161,38 @@ def test_stage2_subgoal_loss_trains_the_head_stage3_starts_from(setup):
     keys = stage3.init_from_stage2(model, run / "stage2")
     assert any(k.startswith("subgoal.") for k in keys)
     torch.testing.assert_close(model.state_dict()["subgoal.net.0.weight"], state["subgoal.net.0.weight"])
+
+
+def test_padded_steps_skip_the_encoder_without_changing_the_loss(setup):
+    """Windows at an episode's end are padded; their frames skip the conv encoder, the loss and gradients are those
+    of encoding every frame."""
+    from torch.utils.data import default_collate
+
+    from himem.data.normalize import load_or_compute_stats
+    from himem.stages import stage2
+    from himem.stages.stage1 import LatentSource
+
+    cfg, run, store = setup
+    stage2.train(cfg, run, progress=False, stop_at=1)
+    ds = stage2.policy_dataset(cfg, store, load_or_compute_stats(store), store.episode_indices(), LatentSource(run / "latents"),
+                               stage2.SkillLabelSource(run / "skills"))
+    T = store.info(0).length
+    batch = default_collate([ds[ds.index.index((0, T - 3))], ds[ds.index.index((1, 0))]])
+    assert not batch[C.PAD_MASK].all()  # the first window runs past the episode's end
+    torch.manual_seed(0)
+    pol = stage2.LatentPolicy(cfg, proprio_dim=4)
+    frames = []
+    hook = pol.encoder.vision.stages[0].register_forward_hook(lambda m, inp, out: frames.append(inp[0].shape[0]))
+    loss, _ = pol(batch)
+    hook.remove()
+    grads = torch.autograd.grad(loss, list(pol.parameters()), allow_unused=True)
+    encode = pol.encoder.forward
+    pol.encoder.forward = lambda *a, mask=None, **k: encode(*a, **k)  # the encoder before: every frame
+    loss_all, _ = pol(batch)
+    grads_all = torch.autograd.grad(loss_all, list(pol.parameters()), allow_unused=True)
+    W = ds.L - cfg.data.chunk + 1
+    assert frames == [int(batch[C.PAD_MASK][:, :W].sum()) * len(cfg.data.cameras)] and frames[0] < 2 * W * len(cfg.data.cameras)
+    torch.testing.assert_close(loss, loss_all)
+    for a, b in zip(grads, grads_all, strict=True):
+        if a is not None:
+            torch.testing.assert_close(a, b)
