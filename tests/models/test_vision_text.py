@@ -34,6 +34,21 @@ def test_conv_encoder_gradients_reach_first_layer():
     assert first.grad is not None and first.grad.abs().sum() > 0
 
 
+def test_conv_encoder_channels_last_on_cpu_gives_the_same_outputs_and_gradients():
+    """The CPU path runs the convs in channels-last layout; outputs and gradients match the plain layout."""
+    torch.manual_seed(0)
+    enc = ConvEncoder(3, [8, 16], 12, 16)
+    x = torch.rand(5, 3, 16, 16)
+    assert enc._check(x).is_contiguous(memory_format=torch.channels_last)
+    y = enc(x)
+    g = torch.autograd.grad(y.square().sum(), list(enc.parameters()))
+    ref = enc.proj(enc.stages(x.contiguous()))  # the stages on the NCHW tensor directly
+    g_ref = torch.autograd.grad(ref.square().sum(), list(enc.parameters()))
+    torch.testing.assert_close(y, ref, atol=1e-5, rtol=1e-4)
+    for a, b in zip(g, g_ref, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-3)
+
+
 def test_conv_encoder_feature_map_only():
     enc = ConvEncoder(3, [4, 8], 0, image_size=16)
     assert enc.feature_map(torch.rand(2, 3, 16, 16)).shape == (2, 8, 4, 4)

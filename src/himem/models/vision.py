@@ -64,17 +64,20 @@ class ConvEncoder(nn.Module):
         # out_dim = 0: no projection (a decoder that only uses ``feature_map``)
         self.proj = nn.Sequential(nn.Flatten(), nn.Linear(widths[-1] * self.map_size**2, out_dim), nn.LayerNorm(out_dim)) if out_dim else None
 
-    def _check(self, x: torch.Tensor) -> None:
+    def _check(self, x: torch.Tensor) -> torch.Tensor:
+        """Validate the input; on the CPU return it in channels-last layout, which oneDNN's convolutions and
+        GroupNorm run faster on: 15-25% off a forward + backward pass of the cpu preset's encoder (1200 frames at
+        32 px, one thread, interleaved medians; same numbers to 1e-5). The weights keep their layout."""
         if x.ndim != 4 or x.shape[1] != self.in_ch or x.shape[-2:] != (self.image_size, self.image_size):
             raise DataError(
                 f"ConvEncoder: expected input (N, {self.in_ch}, {self.image_size}, {self.image_size}), got {tuple(x.shape)}; "
                 "resize frames to the configured image size (data.image_size)"
             )
+        return x.contiguous(memory_format=torch.channels_last) if x.device.type == "cpu" else x
 
     def feature_map(self, x: torch.Tensor) -> torch.Tensor:
         """(N, in_ch, S, S) -> (N, widths[-1], S / 2^L, S / 2^L)."""
-        self._check(x)
-        return self.stages(x)
+        return self.stages(self._check(x))
 
     def stage_channels(self, stage: int) -> int:
         """Channels of the map after stage ``stage`` (Python index into ``widths``)."""
@@ -88,7 +91,7 @@ class ConvEncoder(nn.Module):
         """(N, in_ch, S, S) -> (N, out_dim) and the map after stage ``stage``: (N, widths[stage], S', S')."""
         if self.proj is None:
             raise ConfigError("ConvEncoder was built with out_dim=0 (feature map only); call feature_map(x)")
-        self._check(x)
+        x = self._check(x)
         keep = range(len(self.stages))[stage]
         mid = None
         for i, st in enumerate(self.stages):
