@@ -57,6 +57,9 @@ def _init(task: str, env_kwargs: dict, store_root: str, noise: tuple[float, floa
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from himem.workers import watch_parent
+
+    watch_parent()
     from himem.data.store import EpisodeStore
     from himem.envs import make_env
     from himem.envs.experts import make_expert

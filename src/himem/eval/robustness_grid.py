@@ -80,7 +80,9 @@ def robustness(policy_spec: str, tasks=DEFAULT_TASKS, dims=None, levels=(1, 2, 3
 
         from himem.eval.runner import _work_any
 
-        with ProcessPoolExecutor(int(workers), mp_context=mp.get_context("spawn")) as ex:
+        from himem.workers import watch_parent
+
+        with ProcessPoolExecutor(int(workers), mp_context=mp.get_context("spawn"), initializer=watch_parent) as ex:
             futs = {ex.submit(_work_any, policy_spec, c[0], cfg[c], s): (c, s) for c, s in jobs}
             for f in as_completed(futs):
                 c, s = futs[f]

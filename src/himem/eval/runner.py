@@ -91,6 +91,9 @@ def _one_thread() -> None:
 
 def _init_worker(policy_spec: str, task: str, env_kwargs: dict) -> None:
     global _RUNNER
+    from himem.workers import watch_parent
+
+    watch_parent()
     _one_thread()
     _RUNNER = Runner(policy_spec, task, env_kwargs)
     _one_thread()  # the policy may have imported torch

@@ -109,6 +109,9 @@ _WORKER: dict = {}
 def _worker_init(store_root: str, out_root: str, cfg_dict: dict) -> None:
     import cv2
 
+    from himem.workers import watch_parent
+
+    watch_parent()
     cv2.setNumThreads(1)
     cfg = FlowConfig(**cfg_dict)
     _WORKER.update(store=EpisodeStore(store_root), root=Path(out_root), cfg=cfg, backend=make_backend(cfg))

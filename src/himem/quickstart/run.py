@@ -20,6 +20,7 @@ from typing import Any
 from himem.config import HiMemConfig, apply_overrides, get_preset, to_dict
 from himem.data.store import atomic_write_text
 from himem.errors import ConfigError
+from himem.workers import watch_parent
 
 DEFAULT_TASKS = ("observe_and_pick_up", "put_back_block", "press_button", "pick_place")
 
@@ -158,7 +159,7 @@ class Pipeline:
             threads = max(1, (self.cfg.train3.threads or os.cpu_count() or 1) // par)
             cfg = apply_overrides(self.cfg, [f"train3.threads={threads}"])
             _say(f"stage3: {', '.join(todo)}, {par} at a time ({threads} thread(s) each) ...")
-            with mp.get_context("spawn").Pool(par) as pool:
+            with mp.get_context("spawn").Pool(par, initializer=watch_parent) as pool:
                 training = {v: pool.apply_async(_train_variant_job, (cfg, str(self.run), v, self.o.progress)) for v in todo}
 
                 def trained(v: str, result: tuple[str, float]) -> None:
@@ -229,7 +230,7 @@ class Pipeline:
                 self.run_unit(u, workers=self.o.workers)
             return
         _say(f"evaluate: {len(todo)} units, {n} at a time ...")
-        with mp.get_context("spawn").Pool(n) as pool:
+        with mp.get_context("spawn").Pool(n, initializer=watch_parent) as pool:
             for job in [pool.apply_async(_units_job, (self.o, [u])) for u in todo]:
                 self.timings.update(job.get())
 
