@@ -35,6 +35,24 @@ def test_options_validate():
         QuickstartOptions(out="x", variants=("himem",))
     with pytest.raises(ConfigError, match="--parallel-variants"):
         QuickstartOptions(out="x", parallel_variants=0)
+    with pytest.raises(ConfigError, match="did you mean 'pick_place'"):
+        QuickstartOptions(out="x", task_episodes={"pick_plac": 800})
+    with pytest.raises(ConfigError, match=">= 2 demonstrations"):
+        QuickstartOptions(out="x", task_episodes={"pick_place": 1})
+    o = QuickstartOptions(out="x", episodes=50, task_episodes={"pick_place": 800})
+    assert o.episodes_of("pick_place") == 800 and o.episodes_of("put_back_block") == 50
+
+
+def test_episodes_flag_parses_per_task_counts():
+    from himem.cli.quickstart import parse_episodes
+
+    assert parse_episodes("200") == (200, {})
+    assert parse_episodes("200,pick_place=800") == (200, {"pick_place": 800})
+    assert parse_episodes("pick_place=800, observe_and_pick_up=600") == (None, {"pick_place": 800, "observe_and_pick_up": 600})
+    with pytest.raises(ConfigError, match="not N or TASK=N"):
+        parse_episodes("200,pick_place=many")
+    with pytest.raises(ConfigError, match="two default counts"):
+        parse_episodes("200,300")
 
 
 @pytest.mark.sim
@@ -43,10 +61,17 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
     """Every step, the four variants trained two at a time in worker processes (parallel_variants=2), then a resume."""
     opts = QuickstartOptions(out=tmp_path / "qs", preset="tiny", tasks=("observe_and_pick_up", "pick_place"),
                              variants=("himem", "no_memory", "no_stage2", "dense_history"), episodes=3,
-                             eval_episodes=1, videos=1, workers=2, progress=False, cue_swap_layouts=1)
+                             task_episodes={"pick_place": 4}, eval_episodes=1, videos=1, workers=2, progress=False,
+                             cue_swap_layouts=1)
     report = run_quickstart(opts)
     res = json.loads((tmp_path / "qs" / "results.json").read_text())
     assert set(res["tasks"]) == {"observe_and_pick_up", "pick_place"}
+    from himem.data.store import EpisodeStore
+
+    store = EpisodeStore(tmp_path / "qs" / "data")
+    per_task = [store.info(i).task for i in store.episode_indices()]
+    assert per_task.count("observe_and_pick_up") == 3 and per_task.count("pick_place") == 4  # the per-task count
+    assert res["tasks"]["pick_place"]["demonstrations"] == 4 and res["tasks"]["observe_and_pick_up"]["demonstrations"] == 3
     for t in res["tasks"].values():
         assert set(t["success"]) == {"himem", "no_memory", "no_stage2", "dense_history"}
         assert all(0.0 <= v <= 1.0 for v in t["success"].values()) and t["episodes"] == 1

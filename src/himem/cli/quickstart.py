@@ -16,7 +16,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="cpu", help="config preset (default: cpu)")
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma list of suite tasks")
     p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"comma list from {', '.join(VARIANTS)}")
-    p.add_argument("--episodes", type=int, default=None, help="demonstrations per task (default: QuickstartOptions; --full 200)")
+    p.add_argument("--episodes", default=None, metavar="N[,TASK=N...]",
+                   help="demonstrations per task, with optional per-task exceptions, e.g. 200,pick_place=800 "
+                        "(default: QuickstartOptions, 200; --full 200)")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task and variant (default: QuickstartOptions; --full 100)")
     p.add_argument("--videos", type=int, default=2, help="mp4 rollouts per task and variant")
     p.add_argument("--cue-swap-layouts", type=int, default=8,
@@ -26,6 +28,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Stage III variants trained at once, each in its own process (1 = one after the other)")
     p.add_argument("--full", action="store_true", help="every task and every ablation, 100 evaluation episodes (hours on a CPU)")
     p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
+
+
+def parse_episodes(text: str) -> tuple[int | None, dict[str, int]]:
+    """``--episodes``: "200", "200,pick_place=800" or "pick_place=800" -> (default or None, {task: count})."""
+    from himem.errors import ConfigError
+
+    default, per = None, {}
+    for part in (x.strip() for x in str(text).split(",") if x.strip()):
+        key, _, val = part.rpartition("=")
+        try:
+            n = int(val)
+        except ValueError:
+            raise ConfigError(f"--episodes: {part!r} is not N or TASK=N (e.g. --episodes 200,pick_place=800)") from None
+        if key:
+            per[key] = n
+        elif default is None:
+            default = n
+        else:
+            raise ConfigError(f"--episodes {text}: two default counts ({default}, {n}); give one N and TASK=N for the rest")
+    return default, per
 
 
 def full_tasks() -> tuple[str, ...]:
@@ -45,8 +67,11 @@ def main(args: argparse.Namespace) -> int:
         tasks = tuple(t for t in args.tasks.split(",") if t)
         variants = tuple(v for v in args.variants.split(",") if v)
     counts = {}
-    if args.episodes or args.full:
-        counts["episodes"] = args.episodes or 200
+    default, per_task = parse_episodes(args.episodes) if args.episodes else (None, {})
+    if default is not None or args.full:
+        counts["episodes"] = 200 if default is None else default
+    if per_task:
+        counts["task_episodes"] = per_task
     if args.eval_episodes or args.full:
         counts["eval_episodes"] = args.eval_episodes or 100
     opts = QuickstartOptions(

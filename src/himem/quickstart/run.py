@@ -51,6 +51,7 @@ class QuickstartOptions:
     tasks: tuple[str, ...] = DEFAULT_TASKS  # suite tasks (one shared multi-task store)
     variants: tuple[str, ...] = DEFAULT_VARIANTS  # stage-3 variants to train and evaluate
     episodes: int = 200  # demonstrations per task (collected with execution noise: himem collect --noise)
+    task_episodes: dict[str, int] = field(default_factory=dict)  # per-task exceptions to `episodes`, e.g. {"pick_place": 800}
     eval_episodes: int = 30  # closed-loop evaluation episodes per task and variant
     videos: int = 2  # mp4 rollouts per task and variant
     cue_swap_layouts: int = 8  # layouts of the cue-swap test per memory task and variant (himem.eval.cue_swap); 0 = off
@@ -74,6 +75,18 @@ class QuickstartOptions:
             raise ConfigError(f"--parallel-variants must be >= 1, got {self.parallel_variants}")
         if self.episodes < 2 or self.eval_episodes < 1:
             raise ConfigError(f"--episodes must be >= 2 and --eval-episodes >= 1, got {self.episodes}, {self.eval_episodes}")
+        for t, n in self.task_episodes.items():
+            if t not in self.tasks:
+                from himem.config.base import closest
+
+                raise ConfigError(f"--episodes {t}={n}: {t!r} is not one of the run's tasks{closest(t, list(self.tasks))}; "
+                                  f"tasks: {', '.join(self.tasks)}")
+            if int(n) < 2:
+                raise ConfigError(f"--episodes {t}={n}: expected >= 2 demonstrations")
+
+    def episodes_of(self, task: str) -> int:
+        """Demonstrations collected for ``task``."""
+        return int(self.task_episodes.get(task, self.episodes))
 
 
 def _say(msg: str) -> None:
@@ -119,7 +132,7 @@ class Pipeline:
         sums = {}
         for k, task in enumerate(self.o.tasks):
             sums[task] = self.step(f"collect_{task}", lambda task=task, k=k: collect(
-                task, self.o.episodes, self.data, workers=self.o.workers, seed_start=100_000 * k, append=True,
+                task, self.o.episodes_of(task), self.data, workers=self.o.workers, seed_start=100_000 * k, append=True,
                 progress=self.o.progress, image_size=self.image_size, cameras=list(self.cfg.data.cameras)))
         return sums
 
@@ -328,7 +341,8 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
                                "step_seconds": p.timings}
     media: dict[str, list[str]] = {"Rollout videos": [], "Memory-write timelines": [], "Skill segmentation": []}
     for task, per in evals.items():
-        t = {"memory": TASKS[task]["memory"], "episodes": opts.eval_episodes, "success": {}, "ci95": {}, "mean_length": {}, "latency_ms": {}}
+        t = {"memory": TASKS[task]["memory"], "episodes": opts.eval_episodes, "demonstrations": opts.episodes_of(task),
+             "success": {}, "ci95": {}, "mean_length": {}, "latency_ms": {}}
         for v, r in per.items():
             t["success"][v] = r["success_rate"]
             t["ci95"][v] = r.get("ci95")
@@ -340,7 +354,8 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
         results["tasks"][task] = t
     media["Memory-write timelines"] = _memory_timelines(p, evals)
     media["Skill segmentation"] = sorted(str(x) for x in (p.out / "plots").glob("segments_*.png"))
-    notes = [f"{len(opts.tasks)} tasks x {opts.episodes} demonstrations; {opts.eval_episodes} evaluation episodes per task and variant "
+    demos = f"{opts.episodes} demonstrations" + "".join(f", {t} {n}" for t, n in opts.task_episodes.items())
+    notes = [f"{len(opts.tasks)} tasks x {demos}; {opts.eval_episodes} evaluation episodes per task and variant "
              "on seeds disjoint from the demonstrations."]
     atomic_write_text(prev, str(wall))
     report = write_report(p.out, results, media, notes)
