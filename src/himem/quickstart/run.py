@@ -355,8 +355,8 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
     media["Memory-write timelines"] = _memory_timelines(p, evals)
     media["Skill segmentation"] = sorted(str(x) for x in (p.out / "plots").glob("segments_*.png"))
     demos = f"{opts.episodes} demonstrations" + "".join(f", {t} {n}" for t, n in opts.task_episodes.items())
-    notes = [f"{len(opts.tasks)} tasks x {demos}; {opts.eval_episodes} evaluation episodes per task and variant "
-             "on seeds disjoint from the demonstrations."]
+    notes = [(f"{len(opts.tasks)} tasks x {demos}; {opts.eval_episodes} evaluation episodes per task and variant "
+              "on seeds disjoint from the demonstrations.")]
     atomic_write_text(prev, str(wall))
     report = write_report(p.out, results, media, notes)
     _say(f"report: {report}")
