@@ -113,20 +113,26 @@ def test_a_free_worker_evaluates_a_finished_variant_while_others_train():
     log = []
     training = {"himem": _FakeJob(10, ("ck_h", 10.0), log, "train himem"), "no_memory": _FakeJob(1, ("ck_n", 1.0), log, "train no_memory"),
                 "no_stage2": _FakeJob(3, ("ck_s", 3.0), log, "train no_stage2")}
+    units = {"no_memory": ["eval_a__no_memory", "eval_b__no_memory", "eval_c__no_memory"], "no_stage2": ["eval_a__no_stage2"],
+             "himem": ["eval_a__himem"]}
 
-    def start_eval(v, ck):
-        log.append(f"eval {v} {ck}")
-        return None if v == "no_stage2" else _FakeJob(2, {f"eval_{v}": 2.0}, log, f"eval {v}")
+    def submit(unit):
+        log.append(f"start {unit}")
+        return _FakeJob(2, {unit: 2.0}, log, unit)
 
-    timings = overlap_training_and_eval(training, lambda v, r: log.append(f"trained {v} {r[1]}"), start_eval, workers=2, poll=0)
+    timings = overlap_training_and_eval(training, lambda v, r: log.append(f"trained {v} {r[1]}"), lambda v, ck: units[v],
+                                        submit, workers=2, poll=0)
     # 3 variants on 2 workers: no_memory's finish frees no worker (no_stage2 was queued behind it), no_stage2's does;
-    # no_memory is evaluated first (finished first), then no_stage2 (nothing left to evaluate); himem, the last to
-    # train, is left for run_units
-    assert log.index("trained no_memory 1.0") < log.index("trained no_stage2 3.0") < log.index("eval no_memory ck_n")
-    assert log.index("eval no_memory ck_n") < log.index("done eval no_memory") < log.index("eval no_stage2 ck_s") < log.index("trained himem 10.0")
-    assert "eval no_stage2 ck_s" in log and not any(x.startswith("eval himem") for x in log)
-    assert timings == {"eval_no_memory": 2.0}
-    assert overlap_training_and_eval({"himem": _FakeJob(0, ("ck", 0.0))}, lambda v, r: None, start_eval, workers=2, poll=0) == {}
+    # from then on one unit at a time runs beside himem's training, no_memory's first (it finished first)
+    assert log.index("trained no_memory 1.0") < log.index("trained no_stage2 3.0") < log.index("start eval_a__no_memory")
+    assert log.index("done eval_a__no_memory") < log.index("start eval_b__no_memory") < log.index("trained himem 10.0")
+    # once the last variant has trained, only the running unit is waited for; the rest are left for run_units
+    started = [x for x in log if x.startswith("start")]
+    assert "start eval_a__himem" not in started and "start eval_a__no_stage2" not in started
+    assert set(timings) == {x.removeprefix("start ") for x in started} and len(started) == 3
+    assert log.index("start eval_c__no_memory") < log.index("trained himem 10.0") < log.index("done eval_c__no_memory")
+    assert overlap_training_and_eval({"himem": _FakeJob(0, ("ck", 0.0))}, lambda v, r: None, lambda v, ck: ["u"], submit,
+                                     workers=2, poll=0) == {}
 
 
 def test_results_table_means():

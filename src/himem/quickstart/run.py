@@ -158,8 +158,9 @@ class Pipeline:
         On 2 cores a Stage III step of the cpu preset gains little from the second thread, so two variants side by
         side with one thread each finish sooner than one after the other with two. Each finished variant leaves its
         marker as it ends; a re-run resumes the unfinished ones from their checkpoints. A worker that would idle
-        while the other variants still train evaluates a finished variant instead (its eval / cue-swap units, one
-        thread, the same markers and files as ``run_units``): in the default run no_memory finishes ~3 min before himem.
+        while the other variants still train evaluates a finished variant instead, one eval / cue-swap unit at a time
+        (one thread, the same markers and files as ``run_units``): in the default run no_memory finishes ~3 min
+        before himem.
         """
         import multiprocessing as mp
         import os
@@ -181,14 +182,14 @@ class Pipeline:
                     atomic_write_text(self.done / f"stage3_{v}", json.dumps(ck))
                     _say(f"stage3_{v}: finished in {seconds:.0f} s")
 
-                def start_eval(v: str, ck: str):
-                    units = [u for u in self.eval_units({v: ck}) if not (self.done / u[0]).exists()]
-                    if not units:
-                        return None
-                    _say(f"stage3: evaluating {v} on the free worker beside the training of the others")
-                    return pool.apply_async(_units_job, (self.o, units))
+                def units_of(v: str, ck: str) -> list:
+                    return [u for u in self.eval_units({v: ck}) if not (self.done / u[0]).exists()]
 
-                self.timings.update(overlap_training_and_eval(training, trained, start_eval, par))
+                def submit(unit):
+                    _say(f"stage3: {unit[0]} on the free worker, beside the training of the others")
+                    return pool.apply_async(_units_job, (self.o, [unit]))
+
+                self.timings.update(overlap_training_and_eval(training, trained, units_of, submit, par))
         out = {}
         for v in self.o.variants:
             if v in todo and par > 1:  # trained just now, side by side
@@ -265,18 +266,19 @@ class Pipeline:
                 for t in self.o.tasks if TASKS[t]["memory"] != "markov"}
 
 
-def overlap_training_and_eval(training: dict, on_trained: Callable[[str, Any], None], start_eval: Callable[[str, str], Any],
-                              workers: int, poll: float = 0.2) -> dict[str, float]:
+def overlap_training_and_eval(training: dict, on_trained: Callable[[str, Any], None], units_of: Callable[[str, str], list],
+                              submit: Callable[[Any], Any], workers: int, poll: float = 0.2) -> dict[str, float]:
     """Wait for the training jobs ({variant: async result of (checkpoint, seconds)}, queued in a pool of ``workers``).
 
     Whenever fewer than ``workers`` jobs are unfinished (training, queued or evaluating) while some variant still
-    trains, a finished variant's evaluation starts on the free worker (``start_eval(variant, checkpoint)`` -> an async
-    result of {marker: seconds}, or None when nothing is left to evaluate). Returns when every training job and
-    every evaluation started here has finished, with the evaluations' timings. Jobs are anything with
-    ``ready()`` / ``get()`` (multiprocessing's AsyncResult).
+    trains, the next evaluation unit of a finished variant (``units_of(variant, checkpoint)``, in order) starts on the
+    free worker (``submit(unit)`` -> an async result of {marker: seconds}). Units are started one at a time and only
+    while training goes on, so once the last variant has trained, only the units already running are waited for;
+    the rest are left to ``Pipeline.run_units`` (all workers). Returns the started units' timings. Jobs are anything
+    with ``ready()`` / ``get()`` (multiprocessing's AsyncResult).
     """
     training = dict(training)
-    finished: list[tuple[str, str]] = []  # trained variants not yet handed to a worker for evaluation
+    queue: list = []  # units of trained variants not yet started
     evaluating: list = []
     timings: dict[str, float] = {}
     while training or evaluating:
@@ -285,14 +287,12 @@ def overlap_training_and_eval(training: dict, on_trained: Callable[[str, Any], N
                 result = job.get()
                 del training[v]
                 on_trained(v, result)
-                finished.append((v, result[0]))
+                queue.extend(units_of(v, result[0]))
         for job in [j for j in evaluating if j.ready()]:
             timings.update(job.get())
             evaluating.remove(job)
-        while finished and training and len(training) + len(evaluating) < workers:
-            job = start_eval(*finished.pop(0))
-            if job is not None:
-                evaluating.append(job)
+        while queue and training and len(training) + len(evaluating) < workers:
+            evaluating.append(submit(queue.pop(0)))
         if training or evaluating:
             time.sleep(poll)
     return timings
