@@ -135,6 +135,25 @@ def test_a_free_worker_evaluates_a_finished_variant_while_others_train():
                                      workers=2, poll=0) == {}
 
 
+def test_wall_time_of_a_killed_invocation_counts(tmp_path, monkeypatch):
+    """The run's wall time is recorded after every finished step, so a resumed run's report includes the time of the
+    invocations that were killed before writing a report."""
+    from himem.quickstart import run as qrun
+
+    clock = [1000.0]
+    monkeypatch.setattr(qrun.time, "time", lambda: clock[0])
+    p = qrun.Pipeline(QuickstartOptions(out=tmp_path / "q", preset="tiny"))
+    clock[0] += 30.0
+    p.step("a", lambda: None)  # 30 s, then the process is "killed": no report, no final write
+    clock[0] += 500.0  # the unfinished step's time is lost
+    p2 = qrun.Pipeline(QuickstartOptions(out=tmp_path / "q", preset="tiny"))
+    clock[0] += 12.0
+    assert p2.step("a", lambda: 1 / 0) is None  # skipped: done already
+    assert p2.wall_seconds() == 42.0
+    p2.step("b", lambda: None)
+    assert float((tmp_path / "q" / ".done" / "wall_seconds").read_text()) == 42.0
+
+
 def test_results_table_means():
     r = {"tasks": {"a": {"memory": "M1", "episodes": 2, "success": {"himem": 1.0, "no_memory": 0.5}},
                    "b": {"memory": "M1", "episodes": 2, "success": {"himem": 0.5, "no_memory": 0.0}}}}

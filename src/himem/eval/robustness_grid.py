@@ -79,7 +79,6 @@ def robustness(policy_spec: str, tasks=DEFAULT_TASKS, dims=None, levels=(1, 2, 3
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         from himem.eval.runner import _work_any
-
         from himem.workers import watch_parent
 
         with ProcessPoolExecutor(int(workers), mp_context=mp.get_context("spawn"), initializer=watch_parent) as ex:

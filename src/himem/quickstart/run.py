@@ -14,6 +14,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from multiprocessing import parent_process as mp_parent_process
 from pathlib import Path
 from typing import Any
 
@@ -107,10 +108,22 @@ class Pipeline:
         self.done = self.out / ".done"
         self.done.mkdir(parents=True, exist_ok=True)
         self.timings: dict[str, float] = {}
+        # wall time of earlier invocations (killed ones included: it is written after every finished step)
+        self._wall_file = self.done / "wall_seconds"
+        self._wall_base = float(self._wall_file.read_text()) if self._wall_file.exists() else 0.0
+        self._t0 = time.time()
         cfg = get_preset(opts.preset)
         budget = PRESET_OVERRIDES.get(opts.preset, [])
         self.cfg: HiMemConfig = apply_overrides(cfg, [f"data.store={self.data}", *budget, *opts.overrides])
         self.image_size = self.cfg.data.image_size  # frames are rendered at the size the models train on
+
+    def wall_seconds(self) -> float:
+        """Wall time of this run so far: earlier invocations (up to their last finished step) plus this one."""
+        return self._wall_base + time.time() - self._t0
+
+    def record_wall(self) -> None:
+        if mp_parent_process() is None:  # the main process only (evaluation workers build a Pipeline too)
+            atomic_write_text(self._wall_file, str(self.wall_seconds()))
 
     def step(self, name: str, fn: Callable[[], Any]) -> Any:
         marker = self.done / name
@@ -122,6 +135,7 @@ class Pipeline:
         res = fn()
         self.timings[name] = time.time() - t0
         atomic_write_text(marker, json.dumps(res, default=str))
+        self.record_wall()
         _say(f"{name}: finished in {self.timings[name]:.0f} s")
         return res
 
@@ -180,6 +194,7 @@ class Pipeline:
                     ck, seconds = result
                     self.timings[f"stage3_{v}"] = seconds
                     atomic_write_text(self.done / f"stage3_{v}", json.dumps(ck))
+                    self.record_wall()
                     _say(f"stage3_{v}: finished in {seconds:.0f} s")
 
                 def units_of(v: str, ck: str) -> list:
@@ -247,6 +262,7 @@ class Pipeline:
         with mp.get_context("spawn").Pool(n, initializer=watch_parent) as pool:
             for job in [pool.apply_async(_units_job, (self.o, [u])) for u in todo]:
                 self.timings.update(job.get())
+                self.record_wall()
 
     def evaluate(self, ckpts: dict[str, str]) -> dict[str, dict[str, dict]]:
         """{task: {variant: eval result}} (runs the units still missing)."""
@@ -325,9 +341,7 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
     from himem.envs import TASKS
     from himem.quickstart.report import write_report
 
-    t0 = time.time()
     p = Pipeline(opts)
-    prev = p.done / "wall_seconds"  # wall time of earlier, interrupted invocations
     p.collect()
     p.flow()
     p.stage1()
@@ -335,7 +349,7 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
     ckpts = p.stage3()
     evals = p.evaluate(ckpts)
     swaps = p.cue_swap(ckpts)
-    wall = time.time() - t0 + (float(prev.read_text()) if prev.exists() else 0.0)
+    wall = p.wall_seconds()
     results: dict[str, Any] = {"tasks": {}, "wall_seconds": wall, "config": to_dict(p.cfg),
                                "quickstart": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(opts).items()},
                                "step_seconds": p.timings}
@@ -357,7 +371,7 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
     demos = f"{opts.episodes} demonstrations" + "".join(f", {t} {n}" for t, n in opts.task_episodes.items())
     notes = [(f"{len(opts.tasks)} tasks x {demos}; {opts.eval_episodes} evaluation episodes per task and variant "
               "on seeds disjoint from the demonstrations.")]
-    atomic_write_text(prev, str(wall))
+    atomic_write_text(p._wall_file, str(wall))
     report = write_report(p.out, results, media, notes)
     _say(f"report: {report}")
     return report
