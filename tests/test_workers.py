@@ -55,3 +55,13 @@ def test_a_watched_worker_exits_when_its_parent_is_killed(tmp_path):
         os.kill(worker, signal.SIGKILL)
     _, alive = _orphan_after_parent_kill(tmp_path, "watch", wait=10.0)
     assert not alive
+
+
+def test_watch_parent_does_nothing_in_the_main_process():
+    """A command run in-process (``himem collect --workers 1``) must outlive the shell that started it."""
+    import threading
+
+    from himem.workers import watch_parent
+
+    watch_parent()
+    assert not any(t.name == "himem-watch-parent" for t in threading.enumerate())

@@ -371,7 +371,7 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
     demos = f"{opts.episodes} demonstrations" + "".join(f", {t} {n}" for t, n in opts.task_episodes.items())
     notes = [(f"{len(opts.tasks)} tasks x {demos}; {opts.eval_episodes} evaluation episodes per task and variant "
               "on seeds disjoint from the demonstrations.")]
-    atomic_write_text(p._wall_file, str(wall))
+    p.record_wall()
     report = write_report(p.out, results, media, notes)
     _say(f"report: {report}")
     return report
