@@ -68,6 +68,52 @@ def test_pixel_query_finds_the_queried_colour_and_its_position_bias_masks_a_dist
         pq(torch.zeros(3, 3, 8, 8), torch.zeros(3, 3))  # not a whole number of 2-view frames
 
 
+def test_palette_init_covers_rare_colours_and_is_deterministic():
+    """A k-means of the *distinct* colours: a 2x2 red block on a large grey table still gets a palette entry."""
+    torch.manual_seed(0)
+    img = torch.full((6, 3, 8, 8), 0.5) + 0.02 * torch.rand(6, 3, 8, 8)  # a grey table with a little shading
+    img[:, :, 1:3, 1:3] = torch.tensor([0.9, 0.1, 0.1])[:, None, None]  # a small red block
+    img[:, :, 5:7, 4:6] = torch.tensor([0.1, 0.1, 0.9])[:, None, None]  # a small blue block
+    pq = PixelQuery(dim=4, queries=1, cameras=2, image_size=8, palette=3)
+    pal = pq.init_palette(img).clone()
+    assert pal.shape == (3, 3)
+    for rgb in ((0.9, 0.1, 0.1), (0.1, 0.1, 0.9), (0.5, 0.5, 0.5)):
+        assert (pal - torch.tensor(rgb)).norm(dim=-1).min() < 0.08, (rgb, pal)
+    torch.testing.assert_close(PixelQuery(dim=4, queries=1, cameras=2, image_size=8, palette=3).init_palette(img), pal)
+    with pytest.raises(DataError, match="distinct colours"):
+        PixelQuery(dim=4, queries=1, cameras=2, image_size=8, palette=40).init_palette(img[:, :, :1, :1])
+    with pytest.raises(ConfigError, match="spatial_palette"):
+        PixelQuery(dim=4, queries=1, cameras=2, image_size=8).init_palette(img)
+
+
+def test_palette_query_finds_the_queried_colour_and_gradients_reach_the_query():
+    pq = PixelQuery(dim=2, queries=1, cameras=1, image_size=8, palette=3)
+    with torch.no_grad():
+        pq.palette.copy_(torch.tensor([[0.5, 0.5, 0.5], [0.9, 0.1, 0.1], [0.1, 0.1, 0.9]]))  # table, red, blue
+        pq.query.weight.zero_()
+        pq.query.bias.zero_()
+        pq.query.weight[1, 0], pq.query.weight[2, 1] = 20.0, 20.0  # cond (1, 0) -> red, (0, 1) -> blue
+    img = torch.full((1, 3, 8, 8), 0.5) + 0.05 * torch.rand(1, 3, 8, 8)  # shading: the nearest palette colour still holds
+    img[0, :, 2, 5] = torch.tensor([0.9, 0.1, 0.1])
+    img[0, :, 6, 1] = torch.tensor([0.1, 0.1, 0.9])
+    tok, att = pq(img, torch.tensor([[1.0, 0.0]]), return_attention=True)
+    assert int(att[0, 0].argmax()) == 2 * 8 + 5 and att[0, 0].max() > 0.5  # one pixel among 64 holds most of the mass
+    _, att = pq(img, torch.tensor([[0.0, 1.0]]), return_attention=True)
+    assert int(att[0, 0].argmax()) == 6 * 8 + 1
+    (tok * torch.randn_like(tok)).sum().backward()
+    for name in ("log_scale", "pos"):
+        assert getattr(pq, name).grad.abs().sum() > 0, name
+    assert pq.query.weight.grad.abs().sum() > 0
+    assert "palette" in pq.state_dict() and not pq.palette.requires_grad  # fixed at init, saved with the checkpoint
+
+
+def test_palette_needs_the_pixel_source():
+    with pytest.raises(ConfigError, match="policy.spatial_palette"):
+        _cfg(spatial_queries=1, spatial_palette=8)  # spatial_source=stage
+    with pytest.raises(ConfigError, match="policy.spatial_palette"):
+        _cfg(spatial_queries=1, spatial_source="pixels", spatial_palette=-1)
+
+
 @pytest.mark.parametrize(("queries", "source"), [(0, "stage"), (2, "stage"), (2, "pixels")])
 def test_encoder_tokens_and_gradients(queries, source):
     torch.manual_seed(0)
@@ -138,14 +184,16 @@ def _grounding_batch(n, gen):
     return imgs, names, torch.tensor(labels)
 
 
-@pytest.mark.parametrize("source", ["stage", "pixels"])
-def test_spatial_query_learns_which_slot_the_instruction_names(source):
+@pytest.mark.parametrize(("source", "palette"), [("stage", 0), ("pixels", 0), ("pixels", 4)])
+def test_spatial_query_learns_which_slot_the_instruction_names(source, palette):
     """Fixed tiny grounding problem: with the spatial query the which-slot loss falls far below chance (ln 3)."""
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
     imgs, names, y = _grounding_batch(48, gen)
-    enc = ObservationEncoder(_cfg(spatial_queries=1, spatial_stage=0, spatial_source=source), cameras=1, proprio_dim=1,
-                             image_size=16)
+    enc = ObservationEncoder(_cfg(spatial_queries=1, spatial_stage=0, spatial_source=source, spatial_palette=palette),
+                             cameras=1, proprio_dim=1, image_size=16)
+    if palette:
+        enc.spatial.init_palette(imgs.flatten(0, 2))
     head = torch.nn.Linear(32, 3)
     opt = torch.optim.Adam([*enc.parameters(), *head.parameters()], lr=3e-3)
     proprio = torch.zeros(48, 1, 1)

@@ -18,6 +18,8 @@ class PolicyConfig:
     spatial_source: Literal["stage", "pixels"] = "stage"  # what the spatial queries (and memory.spatial_read) attend over:
     #                                                        the spatial_stage feature map, or the frame's pixels keyed by
     #                                                        colour (models/encoder.py PixelQuery; learns "which block" fast on a probe)
+    spatial_palette: int = 0  # spatial_source=pixels: key pixels by soft membership in this many palette colours (k-means of
+    #                           the store's distinct colours, set at Stage II init) instead of a linear map of RGB; 0 = linear
     planner: Literal["small", "qwen"] = "small"  # planner backbone: small transformer (CPU) or Qwen3-VL (extra `qwen`)
     planner_layers: int = 2  # small planner: transformer layers over the per-step tokens
     planner_heads: int = 4  # small planner: attention heads (must divide hidden_dim)
@@ -49,6 +51,10 @@ class PolicyConfig:
         check(self.spatial_queries >= 0, f"{w}.spatial_queries", f"expected >= 0 (0 = off), got {self.spatial_queries}")
         check(self.spatial_source in ("stage", "pixels"), f"{w}.spatial_source",
               f"expected 'stage' or 'pixels', got {self.spatial_source!r}")
+        check(self.spatial_palette >= 0, f"{w}.spatial_palette", f"expected >= 0 (0 = linear colour key), got {self.spatial_palette}")
+        check(self.spatial_palette == 0 or (self.spatial_source == "pixels" and self.spatial_queries > 0), f"{w}.spatial_palette",
+              f"the palette keys pixels: it needs policy.spatial_source=pixels and policy.spatial_queries >= 1 "
+              f"(got spatial_source={self.spatial_source!r}, spatial_queries={self.spatial_queries}); or set spatial_palette=0")
         n = len(self.image_widths)
         check(-n <= self.spatial_stage < n, f"{w}.spatial_stage",
               f"expected an index into image_widths (length {n}): {-n}..{n - 1}, got {self.spatial_stage}")

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from himem.errors import DataError
+from himem.errors import ConfigError, DataError
 from himem.models.text import TextEncoder
 from himem.models.vision import ConvEncoder
 
@@ -78,11 +78,19 @@ class PixelQuery(nn.Module):
     (docs/stage3.md "Fourth session").
     """
 
-    def __init__(self, dim: int, queries: int, cameras: int, image_size: int, key_dim: int = 16):
+    def __init__(self, dim: int, queries: int, cameras: int, image_size: int, key_dim: int = 16, palette: int = 0):
         super().__init__()
         self.queries, self.key_dim, self.cameras = queries, key_dim, cameras
-        self.key = nn.Conv2d(3, key_dim, 1)  # per-pixel colour key
-        self.query = nn.Linear(dim, queries * key_dim)  # cond -> a colour direction per query (its bias: the fixed part)
+        self.palette_size = int(palette)
+        if self.palette_size:
+            # palette key: a pixel's key is the nearest of K palette colours (init_palette: a k-means of the data's
+            # distinct colours, then fixed; a buffer, so it travels with the checkpoint), a query is a distribution
+            # over the palette
+            self.register_buffer("palette", torch.rand(self.palette_size, 3))  # (K, 3) RGB in [0, 1]
+            self.query = nn.Linear(dim, queries * self.palette_size)  # cond -> palette logits per query
+        else:
+            self.key = nn.Conv2d(3, key_dim, 1)  # per-pixel colour key
+            self.query = nn.Linear(dim, queries * key_dim)  # cond -> a colour direction per query (its bias: the fixed part)
         self.pos = nn.Parameter(torch.zeros(cameras, queries, image_size * image_size))  # per-view position bias
         self.log_scale = nn.Parameter(torch.tensor(1.0))  # attention temperature
         self.out = nn.Sequential(nn.Linear(queries * 5, dim), nn.SiLU(), nn.Linear(dim, dim), nn.LayerNorm(dim))
@@ -93,12 +101,21 @@ class PixelQuery(nn.Module):
             raise DataError(f"PixelQuery: expected (M*V, 3, H, W) with V={self.cameras} and H*W={self.pos.shape[-1]}, "
                             f"got {tuple(images.shape)}")
         pix = images.flatten(2)  # (N, 3, h*w)
-        q = self.query(cond).reshape(N, self.queries, self.key_dim)  # (N, Q, d_k)
-        # q . key(pixel) with a 1x1-conv key = (W_k^T q) . rgb + q . b_k: project the query into RGB instead of keying
-        # every pixel (same numbers, no (N, d_k, h*w) key map)
-        q_rgb = torch.einsum("nqd,dc->nqc", q, self.key.weight[:, :, 0, 0])  # (N, Q, 3)
-        logit = torch.einsum("nqc,ncp->nqp", q_rgb, pix) + (q @ self.key.bias)[..., None]  # (N, Q, h*w)
-        logit = logit * self.log_scale.exp() + self.pos.repeat(N // self.cameras, 1, 1)
+        if self.palette_size:
+            with torch.no_grad():  # nearest palette colour: argmin_k ||rgb - c_k||^2 = argmax_k (2 rgb . c_k - ||c_k||^2)
+                c = self.palette.to(pix.dtype)  # (K, 3)
+                near = torch.addmm(-c.pow(2).sum(-1), pix.transpose(1, 2).reshape(-1, 3), 2.0 * c.t()).argmax(-1)  # (N*h*w,)
+                near = near.reshape(N, 1, h * w).expand(N, self.queries, h * w)  # (N, Q, h*w)
+            q = self.query(cond).reshape(N, self.queries, self.palette_size).softmax(-1)  # (N, Q, K)
+            scale = 5.0 * self.log_scale.exp()  # 13.6 at init: a pixel of the wanted colour outweighs ~1e5 others
+            logit = (q * scale).gather(2, near) + self.pos.repeat(N // self.cameras, 1, 1)  # (N, Q, h*w)
+        else:
+            q = self.query(cond).reshape(N, self.queries, self.key_dim)  # (N, Q, d_k)
+            # q . key(pixel) with a 1x1-conv key = (W_k^T q) . rgb + q . b_k: project the query into RGB instead of
+            # keying every pixel (same numbers, no (N, d_k, h*w) key map)
+            q_rgb = torch.einsum("nqd,dc->nqc", q, self.key.weight[:, :, 0, 0])  # (N, Q, 3)
+            logit = torch.einsum("nqc,ncp->nqp", q_rgb, pix) + (q @ self.key.bias)[..., None]  # (N, Q, h*w)
+            logit = logit * self.log_scale.exp() + self.pos.repeat(N // self.cameras, 1, 1)
         att = logit.softmax(-1)  # (N, Q, h*w)
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=images.device), torch.linspace(-1, 1, w, device=images.device),
                                 indexing="ij")
@@ -107,6 +124,30 @@ class PixelQuery(nn.Module):
         rgb = torch.einsum("nqp,ncp->nqc", att, pix)  # (N, Q, 3) attended colour
         tok = self.out(torch.cat([xy, rgb], -1).flatten(1))  # (N, D)
         return (tok, att) if return_attention else tok
+
+    @torch.no_grad()
+    def init_palette(self, frames: Tensor, iters: int = 30, levels: int = 15, seed: int = 0) -> Tensor:
+        """Set the palette to a k-means of the *distinct* colours of ``frames`` (N, 3, H, W) in [0, 1], each quantized
+        to ``levels`` steps per channel: counting distinct colours rather than pixels keeps the few pixels of a small
+        block from being outvoted by the table. Deterministic in ``seed``; returns the palette (K, 3)."""
+        if not self.palette_size:
+            raise ConfigError("PixelQuery.init_palette: built without a palette (policy.spatial_palette=0)")
+        if frames.ndim != 4 or frames.shape[1] != 3:
+            raise DataError(f"PixelQuery.init_palette: expected frames (N, 3, H, W), got {tuple(frames.shape)}")
+        colours = torch.unique((frames.permute(0, 2, 3, 1).reshape(-1, 3).float() * levels).round() / levels, dim=0)  # (U, 3)
+        K = self.palette_size
+        if len(colours) < K:
+            raise DataError(f"PixelQuery.init_palette: the frames hold {len(colours)} distinct colours, fewer than "
+                            f"policy.spatial_palette={K}; use a smaller palette or more frames")
+        g = torch.Generator().manual_seed(seed)
+        c = colours[torch.randperm(len(colours), generator=g)[:K]].clone()  # (K, 3)
+        for _ in range(iters):
+            a = torch.cdist(colours, c).argmin(1)  # (U,)
+            for k in range(K):
+                if bool((a == k).any()):
+                    c[k] = colours[a == k].mean(0)
+        self.palette.copy_(c)
+        return c.clone()
 
 
 class ObservationEncoder(nn.Module):
@@ -123,7 +164,8 @@ class ObservationEncoder(nn.Module):
         self.spatial_source = getattr(policy_cfg, "spatial_source", "stage")
         self.spatial = None
         if policy_cfg.spatial_queries > 0 and self.spatial_source == "pixels":
-            self.spatial = PixelQuery(d, policy_cfg.spatial_queries, cameras, image_size)
+            self.spatial = PixelQuery(d, policy_cfg.spatial_queries, cameras, image_size,
+                                      palette=getattr(policy_cfg, "spatial_palette", 0))
         elif policy_cfg.spatial_queries > 0:
             self.spatial = SpatialQuery(self.vision.stage_channels(self.spatial_stage), d, policy_cfg.spatial_queries)
         self.fuse = nn.Sequential(nn.Linear(self.num_tokens * d, d), nn.SiLU(), nn.Linear(d, d), nn.LayerNorm(d))
@@ -185,3 +227,25 @@ class ObservationEncoder(nn.Module):
         tokens = torch.cat([v, *parts, p, l], dim=2)  # (B, T, N, D)
         x = self.fuse(tokens.flatten(2))  # (B, T, D)
         return EncoderOutput(x=x, tokens=tokens, spatial_map=fmap.reshape(B, T, self.cameras, *fmap.shape[1:]))
+
+
+def init_palette_from_store(encoder: ObservationEncoder, store, cameras, image_size: int, episodes, frames_per_episode: int = 4,
+                            seed: int = 0) -> Tensor | None:
+    """If the encoder keys pixels by a palette (policy.spatial_palette > 0), set it from the frames of ``episodes``
+    (``frames_per_episode`` evenly spaced frames of every view of each); deterministic. Returns the palette or None."""
+    q = getattr(encoder, "spatial", None)
+    if not isinstance(q, PixelQuery) or not q.palette_size:
+        return None
+    import numpy as np
+
+    from himem.data.transforms import frames_to_tensor
+
+    frames = []
+    for i in episodes:
+        e = store.read_episode(i)
+        for c in cameras:
+            im = np.asarray(e.images[c])  # (T, H, W, 3)
+            frames.append(frames_to_tensor(im[np.linspace(0, len(im) - 1, frames_per_episode).round().astype(int)], image_size))
+    if not frames:
+        raise DataError("init_palette_from_store: no episodes to take the palette's colours from")
+    return q.init_palette(torch.cat(frames), seed=seed)

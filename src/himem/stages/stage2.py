@@ -429,6 +429,9 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     train_eps, val_eps = split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed)
     pds = policy_dataset(cfg, store, stats, train_eps, latents, labels)
     policy = LatentPolicy(cfg, store.proprio_dim, latents.latent_dim, cfg.skills.skill_dim)
+    from himem.models.encoder import init_palette_from_store
+
+    init_palette_from_store(policy.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, seed=cfg.seed)  # (a resume loads over it)
     full = {**to_dict(cfg), "_stage2": {"part": "policy", "store_fingerprint": store.fingerprint(), "train_episodes": train_eps,
                                         "val_episodes": val_eps, "window": pds.L, "skills_hash": file_hash(run / "skills" / "manifest.json")}}
     pt = Trainer(policy, pds, cfg.train2, run / "stage2", full, norm_stats=stats, seed=cfg.seed, progress=progress, desc="stage2/policy")

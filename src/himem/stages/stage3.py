@@ -231,6 +231,10 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     elif cfg.memory.freeze_encoder:
         raise DataError(f"memory.freeze_encoder=true needs a trained encoder from {s2}; run Stage II first "
                         "(or set memory.freeze_encoder=false, or memory.init_from_stage2=true)")
+    else:  # no Stage II to take the encoder's palette from (a resumed checkpoint overwrites it)
+        from himem.models.encoder import init_palette_from_store
+
+        init_palette_from_store(model.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, seed=cfg.seed)
     if use_feature_cache(cfg):  # encode every frame once with the frozen encoder; train without images
         if resume:
             from himem.train.checkpoint import latest_checkpoint, load_checkpoint
