@@ -20,6 +20,12 @@ class PolicyConfig:
     #                                                        colour (models/encoder.py PixelQuery; learns "which block" fast on a probe)
     spatial_palette: int = 0  # spatial_source=pixels: key pixels by soft membership in this many palette colours (k-means of
     #                           the store's distinct colours, set at Stage II init) instead of a linear map of RGB; 0 = linear
+    ground_steps: int = 0  # Stage II grounding warmup (stages/grounding.py): steps training the pixel query + text encoder on
+    #                        single frames to point at the next grasp; needs spatial_source=pixels; 0 = off
+    ground_frames: int = 3  # grounding warmup: the first this many frames of each episode (before the arm moves: later
+    #                         frames let the query follow the gripper to the grasp instead of finding the named block); 0 = all
+    ground_batch: int = 128  # grounding warmup: frames per step
+    ground_lr: float = 3e-3  # grounding warmup: peak learning rate
     planner: Literal["small", "qwen"] = "small"  # planner backbone: small transformer (CPU) or Qwen3-VL (extra `qwen`)
     planner_layers: int = 2  # small planner: transformer layers over the per-step tokens
     planner_heads: int = 4  # small planner: attention heads (must divide hidden_dim)
@@ -55,6 +61,13 @@ class PolicyConfig:
         check(self.spatial_palette == 0 or (self.spatial_source == "pixels" and self.spatial_queries > 0), f"{w}.spatial_palette",
               f"the palette keys pixels: it needs policy.spatial_source=pixels and policy.spatial_queries >= 1 "
               f"(got spatial_source={self.spatial_source!r}, spatial_queries={self.spatial_queries}); or set spatial_palette=0")
+        check(self.ground_steps >= 0, f"{w}.ground_steps", f"expected >= 0 (0 = off), got {self.ground_steps}")
+        check(self.ground_steps == 0 or (self.spatial_source == "pixels" and self.spatial_queries > 0), f"{w}.ground_steps",
+              f"the grounding warmup trains the pixel query: it needs policy.spatial_source=pixels and policy.spatial_queries >= 1 "
+              f"(got spatial_source={self.spatial_source!r}, spatial_queries={self.spatial_queries}); or set ground_steps=0")
+        check(self.ground_frames >= 0, f"{w}.ground_frames", f"expected >= 0 (0 = every frame before the first event), got {self.ground_frames}")
+        check(self.ground_batch >= 1, f"{w}.ground_batch", f"expected >= 1, got {self.ground_batch}")
+        check(self.ground_lr > 0, f"{w}.ground_lr", f"expected > 0, got {self.ground_lr}")
         n = len(self.image_widths)
         check(-n <= self.spatial_stage < n, f"{w}.spatial_stage",
               f"expected an index into image_widths (length {n}): {-n}..{n - 1}, got {self.spatial_stage}")

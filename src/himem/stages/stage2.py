@@ -434,6 +434,12 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     init_palette_from_store(policy.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, seed=cfg.seed)  # (a resume loads over it)
     full = {**to_dict(cfg), "_stage2": {"part": "policy", "store_fingerprint": store.fingerprint(), "train_episodes": train_eps,
                                         "val_episodes": val_eps, "window": pds.L, "skills_hash": file_hash(run / "skills" / "manifest.json")}}
+    if cfg.policy.ground_steps > 0:  # (a'): the pixel query learns where the next grasp is, on single frames
+        from himem.stages.grounding import ground
+
+        gm = ground(cfg, run, policy.encoder, store, train_eps, val_eps, resume=resume, progress=progress)
+        full["_stage2"]["grounding"] = gm
+        print("stage2/ground: " + ", ".join(f"{k} {v:.3g}" for k, v in gm.items()), flush=True)
     pt = Trainer(policy, pds, cfg.train2, run / "stage2", full, norm_stats=stats, seed=cfg.seed, progress=progress, desc="stage2/policy")
     return pt.fit(resume=resume, stop_at=stop_at)
 

@@ -1,0 +1,161 @@
+"""Stage II (a'): grounding warmup of the encoder's pixel query on single frames (policy.ground_steps > 0).
+
+Where is the thing the instruction (or the scene) says to grasp? A policy learns this from the few steps whose
+action depends on it, among thousands that do not; in the cpu quickstart the answer stays at chance after Stage II
+and III (docs/stage3.md). This warmup asks the question directly and cheaply, before LatentPolicy pretraining:
+
+    frames  every step t before an episode's first gripper event (models/subgoal.py: gripper_events)
+    target  y = p_{s_0}[position dims]: the end-effector position at that event (normalized by the targets' own
+            mean and std over the training frames)
+    model   the encoder's TextEncoder + PixelQuery (policy.spatial_source=pixels) on every view of the frame, and a
+            small head G: ((V + 1) * D) -> P on the views' tokens and the instruction embedding
+    loss    L_ground = || G(...) - y ||^2
+
+Only the pixel query and the text encoder are trained here (no conv: ~25 ms per step of 128 frames on one thread),
+and they initialise the LatentPolicy's ``encoder.spatial`` / ``encoder.text``; the head is dropped. The targets come
+from the demonstrations' own proprio and gripper commands, no labels. Checkpoints in RUN/stage2/ground (resumable).
+The validation episodes' frames give ``val/within_3cm``: the fraction of held-out predictions within 3 cm (position
+units are the store's: metres in the built-in suite).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.utils.data import Dataset
+
+from himem import constants as C
+from himem.data.store import EpisodeStore
+from himem.errors import ConfigError, DataError
+
+GROUND_DIR = "ground"  # under RUN/stage2
+
+
+def first_event_frames(store: EpisodeStore, episodes: list[int], mcfg) -> list[tuple[int, int, np.ndarray]]:
+    """[(episode, number of frames before its first gripper event, the position there)] for the episodes that have one."""
+    from himem.models.subgoal import gripper_events
+
+    out = []
+    for i in episodes:
+        e = store.read_episode(i, cameras=[])
+        grip = torch.as_tensor(np.asarray(e.action)[:, mcfg.gripper_dims], dtype=torch.float32)[None]  # (1, T, G)
+        ev = gripper_events(grip, torch.ones(grip.shape[:2], dtype=torch.bool))[0].nonzero()
+        if len(ev):
+            s0 = int(ev[0, 0])
+            out.append((i, s0, np.asarray(e.proprio)[s0, mcfg.position_dims].astype(np.float32)))
+    return out
+
+
+class GroundingFrames(Dataset):
+    """One item per frame before a first gripper event: images (V, 3, S, S), instruction, target (P,) normalized."""
+
+    def __init__(self, store: EpisodeStore, episodes: list[int], cameras, image_size: int, mcfg, frames: int = 0,
+                 target_stats: tuple[np.ndarray, np.ndarray] | None = None):
+        from himem.data.transforms import frames_to_tensor
+
+        spans = first_event_frames(store, episodes, mcfg)
+        if not spans:
+            raise DataError("grounding warmup: no episode has a gripper event (memory.gripper_dims); set policy.ground_steps=0")
+        imgs, instr, tgt = [], [], []
+        for i, s0, pos in spans:
+            s0 = min(s0, frames) if frames > 0 else s0
+            e = store.read_episode(i, cameras=cameras)
+            v = torch.stack([frames_to_tensor(np.asarray(e.images[c])[:s0], image_size) for c in cameras], 1)  # (s0, V, 3, S, S)
+            imgs.append((v * 255).round().to(torch.uint8))
+            instr += [e.instruction] * s0
+            tgt.append(np.repeat(pos[None], s0, 0))
+        self.images = torch.cat(imgs)  # (N, V, 3, S, S) uint8
+        self.instructions = instr
+        y = torch.from_numpy(np.concatenate(tgt))  # (N, P)
+        if target_stats is None:
+            # one scale for every dim (the largest std), so the loss is a squared distance: a per-dim std would blow up
+            # a nearly constant dim (the grasp height) into noise that outweighs x and y
+            target_stats = (y.mean(0).numpy(), np.full(y.shape[1], float(y.std(0).max()) + 1e-6, dtype=np.float32))
+        self.mean, self.std = (torch.as_tensor(s, dtype=torch.float32) for s in target_stats)
+        self.target = (y - self.mean) / self.std
+        self.raw = y
+
+    def __len__(self) -> int:
+        return len(self.target)
+
+    def __getitem__(self, k: int) -> dict:
+        return {C.OBS_IMAGES: self.images[k].float() / 255.0, C.OBS_INSTRUCTION: self.instructions[k], "target": self.target[k]}
+
+
+class GroundingModel(nn.Module):
+    """The encoder's text encoder + pixel query on every view, fused linearly, then a head to P positions."""
+
+    def __init__(self, encoder, position_dim: int):
+        super().__init__()
+        from himem.models.encoder import PixelQuery
+
+        if not isinstance(encoder.spatial, PixelQuery):
+            raise ConfigError("policy.ground_steps > 0 trains the pixel query: set policy.spatial_source=pixels and "
+                              "policy.spatial_queries >= 1 (or policy.ground_steps=0)")
+        self.text, self.spatial, self.cameras = encoder.text, encoder.spatial, encoder.cameras
+        d = encoder.dim
+        self.head = nn.Sequential(nn.Linear((self.cameras + 1) * d, d), nn.SiLU(), nn.Linear(d, position_dim))
+
+    def predict(self, images: Tensor, instructions: list[str]) -> Tensor:
+        """images (B, V, 3, S, S), instructions len B -> (B, P) normalized positions."""
+        B, V = images.shape[:2]
+        lang = self.text(list(instructions))  # (B, D)
+        cond = lang[:, None].expand(B, V, lang.shape[-1]).reshape(B * V, -1)  # (B*V, D), view index fastest
+        tok = self.spatial(images.flatten(0, 1), cond).reshape(B, -1)  # (B, V*D)
+        return self.head(torch.cat([tok, lang], -1))  # the instruction too: what to do with what the query found
+
+    def forward(self, batch: dict) -> tuple[Tensor, dict]:
+        pred = self.predict(batch[C.OBS_IMAGES], list(batch[C.OBS_INSTRUCTION]))
+        loss = (pred - batch["target"]).pow(2).mean()
+        return loss, {"loss": float(loss.detach())}
+
+
+@torch.no_grad()
+def within(model: GroundingModel, ds: GroundingFrames, radius: float = 0.03, batch: int = 256) -> tuple[float, float]:
+    """(fraction of predictions within ``radius`` of the target in the first two position dims, median distance)."""
+    model.eval()
+    d = []
+    for s in range(0, len(ds), batch):
+        idx = range(s, min(len(ds), s + batch))
+        p = model.predict(ds.images[idx.start:idx.stop].float() / 255.0, [ds.instructions[i] for i in idx])
+        p = p * ds.std + ds.mean
+        d.append((p[:, :2] - ds.raw[idx.start:idx.stop, :2]).norm(dim=-1))
+    model.train()
+    d = torch.cat(d)
+    return float((d < radius).float().mean()), float(d.median())
+
+
+def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps: list[int], val_eps: list[int],
+           resume: bool = False, progress: bool = True) -> dict:
+    """Train ``encoder.spatial`` and ``encoder.text`` in place (policy.ground_steps steps); returns the metrics."""
+    import dataclasses
+
+    from himem.config import to_dict
+    from himem.train.checkpoint import load_checkpoint
+    from himem.train.loop import Trainer
+
+    p = cfg.policy
+    model = GroundingModel(encoder, len(cfg.memory.position_dims))
+    ds = GroundingFrames(store, train_eps, cfg.data.cameras, cfg.data.image_size, cfg.memory, p.ground_frames)
+    tcfg = dataclasses.replace(cfg.train2, steps=p.ground_steps, batch_size=min(p.ground_batch, len(ds)), lr=p.ground_lr,
+                               warmup_steps=min(cfg.train2.warmup_steps, p.ground_steps // 10), group_by_length=0,
+                               save_every=min(cfg.train2.save_every, p.ground_steps))
+    out = Path(run) / "stage2" / GROUND_DIR
+    trainer = Trainer(model, ds, tcfg, out, {**to_dict(cfg), "_stage2": {"part": "ground", "frames": len(ds)}},
+                      seed=cfg.seed, progress=progress, desc="stage2/ground")
+    ck = trainer.fit(resume=resume)
+    state, _, _ = load_checkpoint(ck)  # the final weights (also when fit found the run already finished)
+    model.load_state_dict(state)
+    metrics = {"frames": len(ds), "train/within_3cm": within(model, ds)[0]}
+    if val_eps:
+        try:
+            vds = GroundingFrames(store, val_eps, cfg.data.cameras, cfg.data.image_size, cfg.memory, p.ground_frames,
+                                  (ds.mean.numpy(), ds.std.numpy()))
+            metrics["val/within_3cm"], metrics["val/median"] = within(model, vds)
+        except DataError:
+            pass  # no validation episode has an event
+    return metrics
