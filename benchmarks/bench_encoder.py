@@ -39,12 +39,14 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "encoder.json"))
     args = ap.parse_args()
 
-    from himem.config import get_preset
+    from himem.config import apply_overrides, get_preset
     from himem.models.encoder import ObservationEncoder
 
     torch.set_flush_denormal(True)
     torch.manual_seed(0)
-    cfg = get_preset(args.preset)
+    # the spatial readout as it was measured (the stage-map query); the cpu preset's pixel query since the sixth session
+    # has its own benchmark (benchmarks/bench_pixel_query.py)
+    cfg = apply_overrides(get_preset(args.preset), ["policy.spatial_source=stage", "policy.spatial_palette=0", "policy.ground_steps=0"])
     V = len(cfg.data.cameras)
     enc = ObservationEncoder(cfg.policy, V, proprio_dim=8, image_size=args.image_size)
     images = torch.rand(args.B, args.T, V, 3, args.image_size, args.image_size)

@@ -95,10 +95,11 @@ class PolicyConfig:
 
 PRESETS = {
     "tiny": PolicyConfig(hidden_dim=32, image_widths=[8, 16], spatial_queries=1, planner_layers=1, planner_heads=2, executor_hidden=32, executor_layers=1),
-    # cpu: 2 palette-keyed pixel queries (where the named object is: models/encoder.py PixelQuery), grounded on single
-    # frames before Stage II pretraining (stages/grounding.py): pick_place 77% with, 37-40% without (docs/stage3.md)
-    "cpu": PolicyConfig(hidden_dim=128, image_widths=[32, 64, 64, 64], spatial_queries=2, spatial_source="pixels", spatial_palette=16,
-                        ground_steps=1000, planner_layers=2, planner_heads=4, executor_hidden=256),
+    # cpu: 2 spatial queries over the stage-3 map (4 x 4 at 32 px): where the named object is (models/encoder.py). The
+    # palette-keyed pixel query with the grounding warmup (policy.spatial_source=pixels policy.spatial_palette=16
+    # policy.ground_steps=1000) gave pick_place 77% in one run and 33% in the next (the warmup converges in some runs
+    # only; docs/stage3.md "Sixth session"), so it is an option, not the default, until it is stable
+    "cpu": PolicyConfig(hidden_dim=128, image_widths=[32, 64, 64, 64], spatial_queries=2, planner_layers=2, planner_heads=4, executor_hidden=256),
     # paper: qwen_path must be set on the command line (policy.qwen_path=DIR); __post_init__ runs on the preset, so the
     # preset keeps a placeholder that names what belongs there.
     "paper": PolicyConfig(hidden_dim=512, image_widths=[64, 128, 256, 256], planner="qwen", qwen_path="models/Qwen3-VL-4B-Instruct",

@@ -73,9 +73,15 @@ class PixelQuery(nn.Module):
     sharpen onto a few pixels. Each query returns its soft-argmax (x, y) and the attended RGB. N = M * V with the view
     index fastest (``images.flatten(0, 2)`` of (B, T, V, ...)). Measured on a grounding probe (regress the first grasp's
     xy from the first frame, 800 pick_place layouts): 80% of held-out predictions within 3 cm after 10 epochs, 93%
-    after 40; the stage-map query and the plain encoder stayed at the mean (32%) for 30 epochs. In the cpu quickstart
-    (200 layouts per task, mixed-task batches) it has not yet improved closed-loop grounding, so no preset turns it on
-    (docs/stage3.md "Fourth session").
+    after 40; the stage-map query and the plain encoder stayed at the mean (32%) for 30 epochs.
+
+    ``palette=K`` keys a pixel by the nearest of K palette colours instead (``init_palette``: a k-means of the data's
+    distinct colours, then fixed) and makes a query a distribution over the palette: "blue" is one palette entry
+    (or a few shades), not a direction that must also reject yellow and cyan. With 140 pick_place layouts the soft
+    version of this key reached 67% within 3 cm held-out against 37% for the linear key (grounding probe). Grounded on
+    single frames before Stage II (stages/grounding.py) it took the quickstart's pick_place from 37-40% to 77% in one
+    run and to 33% in a fresh-clone run where the warmup converged less well, so no preset turns it on yet
+    (docs/stage3.md "Sixth session").
     """
 
     def __init__(self, dim: int, queries: int, cameras: int, image_size: int, key_dim: int = 16, palette: int = 0):

@@ -149,7 +149,7 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
                       seed=cfg.seed, progress=progress, desc="stage2/ground")
     ck = trainer.fit(resume=resume)
     state, _, _ = load_checkpoint(ck)  # the final weights (also when fit found the run already finished)
-    model.load_state_dict(state)
+    model.to("cpu").load_state_dict(state)  # the LatentPolicy's own Trainer moves the encoder to its device
     metrics = {"frames": len(ds), "train/within_3cm": within(model, ds)[0]}
     if val_eps:
         try:
