@@ -28,6 +28,37 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def stage3_batch(B: int, T: int, V: int, image_size: int, valid: float):
+    """One padded whole-episode batch: images (B, T, V, 3, S, S), proprio (B, T, 8), instructions, mask (B, T) with episode
+    lengths spread evenly so that sum(lengths) = valid * B * T, the longest episode filling the batch."""
+    images = torch.rand(B, T, V, 3, image_size, image_size)
+    proprio = torch.randn(B, T, 8)
+    mean_len = valid * T
+    lengths = [max(1, min(T, round(T - (T - (2 * mean_len - T)) * i / max(1, B - 1)))) for i in range(B)]
+    mask = torch.arange(T)[None] < torch.tensor(lengths)[:, None]  # (B, T)
+    return images, proprio, ["put the red block in the bin"] * B, mask
+
+
+def interleaved_medians(rows: dict, repeats: int) -> tuple[dict[str, float], dict[str, list[float]]]:
+    """Time every row ``repeats`` times, interleaved so that a load change hits every row alike: (medians, all times)."""
+    times: dict[str, list[float]] = {k: [] for k in rows}
+    for _ in range(repeats):
+        for k, fn in rows.items():
+            t = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t)
+    return {k: statistics.median(v) for k, v in times.items()}, times
+
+
+def write_result(path: str, out: dict) -> None:
+    """``out`` plus the machine, torch version and time, as JSON at ``path``."""
+    out = {**out, "threads": torch.get_num_threads(), "torch": torch.__version__, "machine": platform.platform(),
+           "processor": platform.processor(), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(out, indent=2))
+    print(f"wrote {path}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="cpu")
@@ -49,14 +80,7 @@ def main() -> None:
     cfg = apply_overrides(get_preset(args.preset), ["policy.spatial_source=stage", "policy.spatial_palette=0", "policy.ground_steps=0"])
     V = len(cfg.data.cameras)
     enc = ObservationEncoder(cfg.policy, V, proprio_dim=8, image_size=args.image_size)
-    images = torch.rand(args.B, args.T, V, 3, args.image_size, args.image_size)
-    proprio = torch.randn(args.B, args.T, 8)
-    instr = ["put the red block in the bin"] * args.B
-    # episode lengths spread evenly so that sum(lengths) = valid * B * T, the longest episode filling the batch
-    mean_len = args.valid * args.T
-    lengths = [round(args.T - (args.T - (2 * mean_len - args.T)) * i / max(1, args.B - 1)) for i in range(args.B)]
-    lengths = [max(1, min(args.T, n)) for n in lengths]
-    mask = torch.arange(args.T)[None] < torch.tensor(lengths)[:, None]  # (B, T)
+    images, proprio, instr, mask = stage3_batch(args.B, args.T, V, args.image_size, args.valid)
 
     def run(layout: str, masked: bool):
         def fn():
@@ -77,13 +101,7 @@ def main() -> None:
     outs = {k: fn() for k, fn in rows.items()}  # warm-up, and the outputs to compare
     ref = outs["every frame, NCHW"][mask]
     diff = {k: float((o[mask] - ref).abs().max()) for k, o in outs.items()}
-    times: dict[str, list[float]] = {k: [] for k in rows}
-    for _ in range(args.repeats):  # interleaved, so a load change hits every row alike
-        for k, fn in rows.items():
-            t = time.perf_counter()
-            fn()
-            times[k].append(time.perf_counter() - t)
-    med = {k: statistics.median(v) for k, v in times.items()}
+    med, times = interleaved_medians(rows, args.repeats)
     base = med["every frame, NCHW"]
     frames = args.B * args.T * V
     print(f"ObservationEncoder fwd+bwd, preset {args.preset}: B={args.B} x T={args.T} x V={V} = {frames} frames at "
@@ -93,13 +111,8 @@ def main() -> None:
     print(f"|{'-' * 36}|{'-' * 10}|{'-' * 9}|{'-' * 24}|")
     for k in rows:
         print(f"| {k:<34} | {med[k]:8.3f} | {base / med[k]:6.2f}x | {diff[k]:22.1e} |")
-    out = {"args": vars(args), "frames": frames, "real_frames": int(mask.sum()) * V, "seconds": med, "all_seconds": times,
-           "speedup": {k: base / v for k, v in med.items()}, "max_abs_diff": diff, "threads": torch.get_num_threads(),
-           "torch": torch.__version__, "machine": platform.platform(), "processor": platform.processor(),
-           "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    write_result(args.out, {"args": vars(args), "frames": frames, "real_frames": int(mask.sum()) * V, "seconds": med,
+                            "all_seconds": times, "speedup": {k: base / v for k, v in med.items()}, "max_abs_diff": diff})
 
 
 if __name__ == "__main__":

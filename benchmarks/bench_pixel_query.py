@@ -12,13 +12,10 @@ interleaved runs. Prints a table, writes JSON (default benchmarks/results/pixel_
 from __future__ import annotations
 
 import argparse
-import json
-import platform
-import statistics
-import time
 from pathlib import Path
 
 import torch
+from bench_encoder import interleaved_medians, stage3_batch, write_result  # a sibling script (benchmarks/ is sys.path[0])
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,12 +44,7 @@ def main() -> None:
     torch.manual_seed(0)
     base = get_preset("cpu")
     V = len(base.data.cameras)
-    images = torch.rand(args.B, args.T, V, 3, args.image_size, args.image_size)
-    proprio = torch.randn(args.B, args.T, 8)
-    instr = ["put the red block in the bin"] * args.B
-    mean_len = args.valid * args.T
-    lengths = [max(1, min(args.T, round(args.T - (args.T - (2 * mean_len - args.T)) * i / max(1, args.B - 1)))) for i in range(args.B)]
-    mask = torch.arange(args.T)[None] < torch.tensor(lengths)[:, None]  # (B, T)
+    images, proprio, instr, mask = stage3_batch(args.B, args.T, V, args.image_size, args.valid)
 
     def runner(overrides):
         cfg = apply_overrides(base, overrides)
@@ -69,13 +61,7 @@ def main() -> None:
     rows = {k: runner(v) for k, v in VARIANTS.items()}
     for fn in rows.values():
         fn()  # warm-up
-    times: dict[str, list[float]] = {k: [] for k in rows}
-    for _ in range(args.repeats):
-        for k, fn in rows.items():
-            t = time.perf_counter()
-            fn()
-            times[k].append(time.perf_counter() - t)
-    med = {k: statistics.median(v) for k, v in times.items()}
+    med, times = interleaved_medians(rows, args.repeats)
     ref = med["stage-map query (the preset)"]
     print(f"ObservationEncoder fwd+bwd (cpu preset), B={args.B} x T={args.T} x V={V} frames at {args.image_size} px, "
           f"{int(mask.sum()) * V} inside the episodes; {torch.get_num_threads()} thread(s), median of {args.repeats}")
@@ -83,12 +69,7 @@ def main() -> None:
     print(f"|{'-' * 34}|{'-' * 10}|{'-' * 20}|")
     for k in rows:
         print(f"| {k:<32} | {med[k]:8.3f} | {med[k] / ref:17.2f}x |")
-    out = {"args": vars(args), "variants": VARIANTS, "seconds": med, "all_seconds": times, "threads": torch.get_num_threads(),
-           "torch": torch.__version__, "machine": platform.platform(), "processor": platform.processor(),
-           "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    write_result(args.out, {"args": vars(args), "variants": VARIANTS, "seconds": med, "all_seconds": times})
 
 
 if __name__ == "__main__":
