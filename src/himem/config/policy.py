@@ -18,7 +18,7 @@ class PolicyConfig:
     spatial_source: Literal["stage", "pixels"] = "stage"  # what the spatial queries (and memory.spatial_read) attend over:
     #                                                        the spatial_stage feature map, or the frame's pixels keyed by
     #                                                        colour (models/encoder.py PixelQuery; learns "which block" fast on a probe)
-    spatial_palette: int = 0  # spatial_source=pixels: key pixels by soft membership in this many palette colours (k-means of
+    spatial_palette: int = 0  # spatial_source=pixels: key each pixel by the nearest of this many palette colours (a k-means of
     #                           the store's distinct colours, set at Stage II init) instead of a linear map of RGB; 0 = linear
     ground_steps: int = 0  # Stage II grounding warmup (stages/grounding.py): steps training the pixel query + text encoder on
     #                        single frames to point at the next grasp; needs spatial_source=pixels; 0 = off

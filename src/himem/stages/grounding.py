@@ -4,17 +4,19 @@ Where is the thing the instruction (or the scene) says to grasp? A policy learns
 action depends on it, among thousands that do not; in the cpu quickstart the answer stays at chance after Stage II
 and III (docs/stage3.md). This warmup asks the question directly and cheaply, before LatentPolicy pretraining:
 
-    frames  every step t before an episode's first gripper event (models/subgoal.py: gripper_events)
-    target  y = p_{s_0}[position dims]: the end-effector position at that event (normalized by the targets' own
-            mean and std over the training frames)
+    frames  the first policy.ground_frames steps of every episode (0: every step) that lie before its first gripper
+            event (models/subgoal.py: gripper_events): the scene as it starts, before the arm gives the answer away
+    target  y = p_{s_0}[position dims]: the end-effector position at that event (minus the training targets' mean,
+            over one scale for every dim: their largest std)
     model   the encoder's TextEncoder + PixelQuery (policy.spatial_source=pixels) on every view of the frame, and a
             small head G: ((V + 1) * D) -> P on the views' tokens and the instruction embedding
     loss    L_ground = || G(...) - y ||^2
 
-Only the pixel query and the text encoder are trained here (no conv: ~25 ms per step of 128 frames on one thread),
+Only the pixel query and the text encoder are trained here (no conv: 1000 steps of 128 frames took 84 s on one thread),
 and they initialise the LatentPolicy's ``encoder.spatial`` / ``encoder.text``; the head is dropped. The targets come
 from the demonstrations' own proprio and gripper commands, no labels. Checkpoints in RUN/stage2/ground (resumable).
-The validation episodes' frames give ``val/within_3cm``: the fraction of held-out predictions within 3 cm (position
+How well it converges varies from run to run (pick_place held-out 25-74% over seeds; docs/stage3.md "Sixth session"),
+so no preset turns it on yet. The validation episodes' frames give ``val/within_3cm``: the fraction of held-out predictions within 3 cm (position
 units are the store's: metres in the built-in suite).
 """
 
@@ -87,7 +89,7 @@ class GroundingFrames(Dataset):
 
 
 class GroundingModel(nn.Module):
-    """The encoder's text encoder + pixel query on every view, fused linearly, then a head to P positions."""
+    """The encoder's text encoder + pixel query on every view, then an MLP head on the views' tokens and the instruction."""
 
     def __init__(self, encoder, position_dim: int):
         super().__init__()
