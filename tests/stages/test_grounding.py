@@ -70,6 +70,7 @@ def test_grounding_warmup_learns_the_named_block_and_resumes(store, tmp_path):
     from himem.models.encoder import ObservationEncoder, init_palette_from_store
     from himem.stages.grounding import GroundingFrames, GroundingModel, ground, within
 
+    torch.manual_seed(0)  # the encoder's init (passes for seeds 0-5; unseeded, 1 run in ~4 fell to 75%)
     cfg = _cfg(store, "policy.ground_steps=300", "policy.ground_batch=32", "policy.ground_lr=1e-2", "policy.ground_frames=1")
     train, val = list(range(20)), list(range(20, 24))
     enc = ObservationEncoder(cfg.policy, 2, 5, 16)
