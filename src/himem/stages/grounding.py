@@ -65,8 +65,8 @@ class GroundingFrames(Dataset):
         imgs, instr, tgt = [], [], []
         for i, s0, pos in spans:
             s0 = min(s0, frames) if frames > 0 else s0
-            e = store.read_episode(i, cameras=cameras)
-            v = torch.stack([frames_to_tensor(np.asarray(e.images[c])[:s0], image_size) for c in cameras], 1)  # (s0, V, 3, S, S)
+            e = store.read_window(i, 0, s0, cameras=cameras)  # only the frames used (first_event_frames read no images)
+            v = torch.stack([frames_to_tensor(np.asarray(e.images[c]), image_size) for c in cameras], 1)  # (s0, V, 3, S, S)
             imgs.append((v * 255).round().to(torch.uint8))
             instr += [e.instruction] * s0
             tgt.append(np.repeat(pos[None], s0, 0))
