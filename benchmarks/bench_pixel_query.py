@@ -4,9 +4,10 @@
 
 One Stage III batch of the cpu quickstart (as benchmarks/bench_encoder.py: B whole episodes padded to T steps, two
 32 px views, the padded steps masked), through the ``ObservationEncoder`` of the cpu preset with its spatial readout
-switched between: none; 2 queries over the stage map (the preset); 2 pixel queries with the linear colour key; 2 pixel
-queries with the 16-colour palette key (policy.spatial_palette=16). Rows are medians of ``--repeats``
-interleaved runs. Prints a table, writes JSON (default benchmarks/results/pixel_query.json).
+switched between: none; 2 queries over the stage map (the preset until the seventh session); 2 pixel queries with
+the linear colour key; 2 or 4 pixel queries with the 16-colour palette key (policy.spatial_palette=16); 4 pixel
+queries with the palette and 4 stage-map queries beside them (policy.spatial_source=both). Rows are medians of
+``--repeats`` interleaved runs (the numbers in the name: queries per view). Prints a table, writes JSON (default benchmarks/results/pixel_query.json).
 """
 
 from __future__ import annotations
@@ -19,11 +20,14 @@ from bench_encoder import interleaved_medians, stage3_batch, write_result  # a s
 
 ROOT = Path(__file__).resolve().parents[1]
 
-VARIANTS = {  # name -> policy overrides on the cpu preset
-    "no spatial readout": ["policy.spatial_queries=0"],
-    "stage-map query (the preset)": [],
-    "pixel query, linear key": ["policy.spatial_source=pixels"],
-    "pixel query, palette key": ["policy.spatial_source=pixels", "policy.spatial_palette=16"],
+STAGE2 = ["policy.spatial_palette=0", "policy.ground_steps=0", "policy.spatial_source=stage", "policy.spatial_queries=2"]
+VARIANTS = {  # name -> policy overrides on the cpu preset (explicit, so the rows do not move with the preset)
+    "no spatial readout": ["policy.spatial_queries=0", "policy.spatial_palette=0", "policy.ground_steps=0"],
+    "stage-map query, 2": STAGE2,
+    "pixel query, linear key, 2": [*STAGE2, "policy.spatial_source=pixels"],
+    "pixel query, palette key, 2": [*STAGE2, "policy.spatial_source=pixels", "policy.spatial_palette=16"],
+    "pixel query, palette key, 4": [*STAGE2, "policy.spatial_source=pixels", "policy.spatial_palette=16", "policy.spatial_queries=4"],
+    "pixel + stage-map, palette, 4": [*STAGE2, "policy.spatial_source=both", "policy.spatial_palette=16", "policy.spatial_queries=4"],
 }
 
 
@@ -62,7 +66,7 @@ def main() -> None:
     for fn in rows.values():
         fn()  # warm-up
     med, times = interleaved_medians(rows, args.repeats)
-    ref = med["stage-map query (the preset)"]
+    ref = med["stage-map query, 2"]
     print(f"ObservationEncoder fwd+bwd (cpu preset), B={args.B} x T={args.T} x V={V} frames at {args.image_size} px, "
           f"{int(mask.sum()) * V} inside the episodes; {torch.get_num_threads()} thread(s), median of {args.repeats}")
     print(f"| {'spatial readout':<32} | {'seconds':>8} | {'vs stage-map query':>18} |")

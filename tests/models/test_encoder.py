@@ -6,7 +6,7 @@ import torch
 from himem.config.policy import PolicyConfig
 from himem.errors import ConfigError
 from himem.errors import DataError
-from himem.models.encoder import ObservationEncoder, PixelQuery, SpatialQuery
+from himem.models.encoder import ObservationEncoder, PixelQuery, SpatialQuery, palette_features
 
 COLOURS = {"red": (1.0, 0.1, 0.1), "green": (0.1, 1.0, 0.1), "blue": (0.1, 0.1, 1.0)}
 
@@ -76,9 +76,9 @@ def test_palette_init_covers_rare_colours_and_is_deterministic():
     img[:, :, 5:7, 4:6] = torch.tensor([0.1, 0.1, 0.9])[:, None, None]  # a small blue block
     pq = PixelQuery(dim=4, queries=1, cameras=2, image_size=8, palette=3)
     pal = pq.init_palette(img).clone()
-    assert pal.shape == (3, 3)
+    assert pal.shape == (3, 4)  # in the key space: chromaticity and brightness
     for rgb in ((0.9, 0.1, 0.1), (0.1, 0.1, 0.9), (0.5, 0.5, 0.5)):
-        assert (pal - torch.tensor(rgb)).norm(dim=-1).min() < 0.08, (rgb, pal)
+        assert (pal - palette_features(torch.tensor(rgb))).norm(dim=-1).min() < 0.05, (rgb, pal)
     torch.testing.assert_close(PixelQuery(dim=4, queries=1, cameras=2, image_size=8, palette=3).init_palette(img), pal)
     with pytest.raises(DataError, match="distinct colours"):
         PixelQuery(dim=4, queries=1, cameras=2, image_size=8, palette=40).init_palette(img[:, :, :1, :1])
@@ -89,7 +89,7 @@ def test_palette_init_covers_rare_colours_and_is_deterministic():
 def test_palette_query_finds_the_queried_colour_and_gradients_reach_the_query():
     pq = PixelQuery(dim=2, queries=1, cameras=1, image_size=8, palette=3)
     with torch.no_grad():
-        pq.palette.copy_(torch.tensor([[0.5, 0.5, 0.5], [0.9, 0.1, 0.1], [0.1, 0.1, 0.9]]))  # table, red, blue
+        pq.palette.copy_(palette_features(torch.tensor([[0.5, 0.5, 0.5], [0.9, 0.1, 0.1], [0.1, 0.1, 0.9]])))  # table, red, blue
         pq.query.weight.zero_()
         pq.query.bias.zero_()
         pq.query.weight[1, 0], pq.query.weight[2, 1] = 20.0, 20.0  # cond (1, 0) -> red, (0, 1) -> blue
@@ -107,33 +107,69 @@ def test_palette_query_finds_the_queried_colour_and_gradients_reach_the_query():
     assert "palette" in pq.state_dict() and not pq.palette.requires_grad  # fixed at init, saved with the checkpoint
 
 
+def test_palette_key_keeps_a_blocks_shades_together_and_tells_orange_from_yellow():
+    """The key space is chromaticity + a little brightness: a block's lit and shadowed faces share an entry, orange and
+    yellow (close in RGB) do not, and the lookup table gives exactly the direct nearest-entry computation."""
+    from himem.envs.memsuite.scene import COLORS
+
+    names = ["red", "orange", "yellow", "green", "blue", "purple", "cyan"]
+    img = torch.full((4, 3, 16, 16), 0.55)  # a grey table
+    for i, n in enumerate(names):
+        rgb = torch.tensor(COLORS[n][:3])
+        img[:, :, 2 * i, 0:2] = rgb[:, None]  # the lit face
+        img[:, :, 2 * i, 2:4] = 0.7 * rgb[:, None]  # the face in shadow
+    img[:, :, 15] = torch.linspace(0.2, 0.8, 16)  # a strip of greys (the robot, the bin)
+    img = (img * 255).round() / 255  # 8-bit, like a render
+    pq = PixelQuery(dim=4, queries=1, cameras=1, image_size=16, palette=10)
+    pq.init_palette(img)
+    near = pq.nearest(img.flatten(2))  # (4, 256)
+    torch.testing.assert_close(near, pq._nearest_direct(img.flatten(2).transpose(1, 2).reshape(-1, 3)).reshape(4, -1))
+    entry = near[0].reshape(16, 16)
+    for i, n in enumerate(names):
+        assert entry[2 * i, 0] == entry[2 * i, 3], f"{n}: lit and shadowed faces in different entries"
+    assert len({int(entry[2 * i, 0]) for i in range(len(names))}) == len(names)  # every colour its own entry
+    assert int(entry[2 * names.index("orange"), 0]) != int(entry[2 * names.index("yellow"), 0])
+    state = {k: v.clone() for k, v in pq.state_dict().items()}
+    with torch.no_grad():
+        pq.palette.copy_(torch.roll(pq.palette, 1, 0))  # a changed palette rebuilds the table
+    assert not torch.equal(pq.nearest(img.flatten(2)), near)
+    pq.load_state_dict(state)
+    assert torch.equal(pq.nearest(img.flatten(2)), near)
+
+
 def test_palette_needs_the_pixel_source():
     with pytest.raises(ConfigError, match="policy.spatial_palette"):
         _cfg(spatial_queries=1, spatial_palette=8)  # spatial_source=stage
     with pytest.raises(ConfigError, match="policy.spatial_palette"):
         _cfg(spatial_queries=1, spatial_source="pixels", spatial_palette=-1)
+    with pytest.raises(ConfigError, match="policy.spatial_palette"):
+        _cfg(spatial_queries=1, spatial_source="pixels", spatial_palette=300)  # the lookup table holds uint8 indices
 
 
-@pytest.mark.parametrize(("queries", "source"), [(0, "stage"), (2, "stage"), (2, "pixels")])
+@pytest.mark.parametrize(("queries", "source"), [(0, "stage"), (2, "stage"), (2, "pixels"), (2, "both")])
 def test_encoder_tokens_and_gradients(queries, source):
     torch.manual_seed(0)
     enc = ObservationEncoder(_cfg(spatial_queries=queries, spatial_source=source), cameras=2, proprio_dim=3, image_size=16)
     x, tokens = enc(torch.rand(2, 3, 2, 3, 16, 16), torch.randn(2, 3, 3), ["pick the red block", "pick the blue block"],
                     return_tokens=True)
     assert x.shape == (2, 3, 32)
-    assert tokens.shape == (2, 3, (4 if queries else 2) + 2, 32) and enc.num_tokens == tokens.shape[2]
+    readouts = {"stage": 1, "pixels": 1, "both": 2}[source] if queries else 0
+    assert tokens.shape == (2, 3, 2 * (1 + readouts) + 2, 32) and enc.num_tokens == tokens.shape[2]
     (x * torch.randn_like(x)).sum().backward()
     assert enc.text.bag.weight.grad.abs().sum() > 0
     if queries:
         assert enc.spatial.query.weight.grad.abs().sum() > 0  # the instruction reaches the spatial attention
         assert enc.spatial.key.weight.grad.abs().sum() > 0
+    if source == "both":  # a pixel query and a stage-map query per view; memory.spatial_read reads the stage map
+        assert enc.spatial.pos.grad.abs().sum() > 0 and enc.spatial_stage_query.query.weight.grad.abs().sum() > 0
+        assert enc.encode(torch.rand(1, 2, 2, 3, 16, 16), torch.randn(1, 2, 3), ["x"]).spatial_map.shape[3] != 3
     if source == "pixels":  # the spatial map is the frame itself (what memory.spatial_read then queries)
         assert enc.spatial.pos.grad.abs().sum() > 0
         imgs = torch.rand(1, 2, 2, 3, 16, 16)
         assert torch.equal(enc.encode(imgs, torch.randn(1, 2, 3), ["x"]).spatial_map, imgs)
 
 
-@pytest.mark.parametrize(("queries", "source"), [(0, "stage"), (2, "stage"), (2, "pixels")])
+@pytest.mark.parametrize(("queries", "source"), [(0, "stage"), (2, "stage"), (2, "pixels"), (2, "both")])
 def test_encoder_mask_skips_padded_frames_without_changing_real_steps(queries, source):
     torch.manual_seed(0)
     enc = ObservationEncoder(_cfg(spatial_queries=queries, spatial_source=source), cameras=2, proprio_dim=3, image_size=16)

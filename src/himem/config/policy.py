@@ -15,13 +15,15 @@ class PolicyConfig:
     text_kind: Literal["hash", "minilm"] = "hash"  # instruction encoder: hashed n-gram bag, or frozen MiniLM + projection (extra `text`)
     spatial_queries: int = 0  # Q instruction-conditioned queries attending over each view's feature map (0 = off; see models/encoder.py)
     spatial_stage: int = -2  # which ConvEncoder stage's map the spatial queries attend over (Python index into image_widths)
-    spatial_source: Literal["stage", "pixels"] = "stage"  # what the spatial queries (and memory.spatial_read) attend over:
+    spatial_source: Literal["stage", "pixels", "both"] = "stage"  # what the spatial queries (and memory.spatial_read) attend over:
     #                                                        the spatial_stage feature map, or the frame's pixels keyed by
-    #                                                        colour (models/encoder.py PixelQuery; learns "which block" fast on a probe)
-    spatial_palette: int = 0  # spatial_source=pixels: key each pixel by the nearest of this many palette colours (a k-means of
+    #                                                        colour (models/encoder.py PixelQuery; learns "which block" fast on a probe),
+    #                                                        or both: a pixel query and a stage-map query per view
+    #                                                        (memory.spatial_read then reads the stage map)
+    spatial_palette: int = 0  # spatial_source=pixels|both: key each pixel by the nearest of this many palette colours (a k-means of
     #                           the store's distinct colours, set at Stage II init) instead of a linear map of RGB; 0 = linear
     ground_steps: int = 0  # Stage II grounding warmup (stages/grounding.py): steps training the pixel query + text encoder on
-    #                        single frames to point at the next grasp; needs spatial_source=pixels; 0 = off
+    #                        single frames to point at the next grasp; needs spatial_source=pixels or both; 0 = off
     ground_frames: int = 3  # grounding warmup: the first this many frames of each episode (before the arm moves: later
     #                         frames let the query follow the gripper to the grasp instead of finding the named block); 0 = all
     ground_batch: int = 128  # grounding warmup: frames per step
@@ -55,15 +57,15 @@ class PolicyConfig:
               f"expected a non-empty list of positive widths, got {list(self.image_widths)}")
         check(self.text_kind in ("hash", "minilm"), f"{w}.text_kind", f"expected 'hash' or 'minilm', got {self.text_kind!r}")
         check(self.spatial_queries >= 0, f"{w}.spatial_queries", f"expected >= 0 (0 = off), got {self.spatial_queries}")
-        check(self.spatial_source in ("stage", "pixels"), f"{w}.spatial_source",
-              f"expected 'stage' or 'pixels', got {self.spatial_source!r}")
-        check(self.spatial_palette >= 0, f"{w}.spatial_palette", f"expected >= 0 (0 = linear colour key), got {self.spatial_palette}")
-        check(self.spatial_palette == 0 or (self.spatial_source == "pixels" and self.spatial_queries > 0), f"{w}.spatial_palette",
-              f"the palette keys pixels: it needs policy.spatial_source=pixels and policy.spatial_queries >= 1 "
+        check(self.spatial_source in ("stage", "pixels", "both"), f"{w}.spatial_source",
+              f"expected 'stage', 'pixels' or 'both', got {self.spatial_source!r}")
+        check(0 <= self.spatial_palette <= 256, f"{w}.spatial_palette", f"expected 0..256 (0 = linear colour key), got {self.spatial_palette}")
+        check(self.spatial_palette == 0 or (self.spatial_source in ("pixels", "both") and self.spatial_queries > 0), f"{w}.spatial_palette",
+              f"the palette keys pixels: it needs policy.spatial_source=pixels|both and policy.spatial_queries >= 1 "
               f"(got spatial_source={self.spatial_source!r}, spatial_queries={self.spatial_queries}); or set spatial_palette=0")
         check(self.ground_steps >= 0, f"{w}.ground_steps", f"expected >= 0 (0 = off), got {self.ground_steps}")
-        check(self.ground_steps == 0 or (self.spatial_source == "pixels" and self.spatial_queries > 0), f"{w}.ground_steps",
-              f"the grounding warmup trains the pixel query: it needs policy.spatial_source=pixels and policy.spatial_queries >= 1 "
+        check(self.ground_steps == 0 or (self.spatial_source in ("pixels", "both") and self.spatial_queries > 0), f"{w}.ground_steps",
+              f"the grounding warmup trains the pixel query: it needs policy.spatial_source=pixels|both and policy.spatial_queries >= 1 "
               f"(got spatial_source={self.spatial_source!r}, spatial_queries={self.spatial_queries}); or set ground_steps=0")
         check(self.ground_frames >= 0, f"{w}.ground_frames", f"expected >= 0 (0 = every frame before the first event), got {self.ground_frames}")
         check(self.ground_batch >= 1, f"{w}.ground_batch", f"expected >= 1, got {self.ground_batch}")

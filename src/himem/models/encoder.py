@@ -76,12 +76,13 @@ class PixelQuery(nn.Module):
     after 40; the stage-map query and the plain encoder stayed at the mean (32%) for 30 epochs.
 
     ``palette=K`` keys a pixel by the nearest of K palette colours instead (``init_palette``: a k-means of the data's
-    distinct colours, then fixed) and makes a query a distribution over the palette: "blue" is one palette entry
-    (or a few shades), not a direction that must also reject yellow and cyan. With 140 pick_place layouts the soft
-    version of this key reached 67% within 3 cm held-out against 37% for the linear key (grounding probe). Grounded on
-    single frames before Stage II (stages/grounding.py) it took the quickstart's pick_place from 37-40% to 77% in one
-    run and to 33% in a fresh-clone run where the warmup converged less well, so no preset turns it on yet
-    (docs/stage3.md "Sixth session").
+    distinct colours in a chromaticity + brightness space, ``palette_features``, then fixed; a lookup table makes the
+    key one gather per pixel) and makes a query a distribution over the palette: "blue" is one palette entry (or a few
+    shades), not a direction that must also reject yellow and cyan. With 140 pick_place layouts the soft version of
+    this key reached 67% within 3 cm held-out against 37% for the linear key (grounding probe). Grounded on single
+    frames before Stage II (stages/grounding.py), the RGB palette's warmup converged in some runs only (pick_place
+    held-out 25-74% over 3 seeds); with the chromaticity key and 4 queries it reached 74-100% over 4 seeds
+    (docs/stage3.md "Seventh session").
     """
 
     def __init__(self, dim: int, queries: int, cameras: int, image_size: int, key_dim: int = 16, palette: int = 0):
@@ -92,7 +93,8 @@ class PixelQuery(nn.Module):
             # palette key: a pixel's key is the nearest of K palette colours (init_palette: a k-means of the data's
             # distinct colours, then fixed; a buffer, so it travels with the checkpoint), a query is a distribution
             # over the palette
-            self.register_buffer("palette", torch.rand(self.palette_size, 3))  # (K, 3) RGB in [0, 1]
+            self.register_buffer("palette", torch.rand(self.palette_size, 4))  # (K, 4) in the key space (palette_features)
+            self._lut, self._lut_of, self._lut_version = None, None, -1  # nearest-entry lookup table (built on first use)
             self.query = nn.Linear(dim, queries * self.palette_size)  # cond -> palette logits per query
         else:
             self.key = nn.Conv2d(3, key_dim, 1)  # per-pixel colour key
@@ -108,13 +110,11 @@ class PixelQuery(nn.Module):
                             f"got {tuple(images.shape)}")
         pix = images.flatten(2)  # (N, 3, h*w)
         if self.palette_size:
-            with torch.no_grad():  # nearest palette colour: argmin_k ||rgb - c_k||^2 = argmax_k (2 rgb . c_k - ||c_k||^2)
-                c = self.palette.to(pix.dtype)  # (K, 3)
-                near = torch.addmm(-c.pow(2).sum(-1), pix.transpose(1, 2).reshape(-1, 3), 2.0 * c.t()).argmax(-1)  # (N*h*w,)
-                near = near.reshape(N, 1, h * w).expand(N, self.queries, h * w)  # (N, Q, h*w)
-            q = self.query(cond).reshape(N, self.queries, self.palette_size).softmax(-1)  # (N, Q, K)
+            near = self.nearest(pix)  # (N, h*w) nearest palette entry of every pixel
+            ql = self.query(cond).reshape(N, self.queries, self.palette_size)  # (N, Q, K) palette logits
             scale = 5.0 * self.log_scale.exp()  # 13.6 at init: a pixel of the wanted colour outweighs ~1e5 others
-            logit = (q * scale).gather(2, near) + self.pos.repeat(N // self.cameras, 1, 1)  # (N, Q, h*w)
+            pos = self.pos.repeat(N // self.cameras, 1, 1)  # (N, Q, h*w)
+            att = self._palette_attention(ql.softmax(-1), near, scale, pos)  # (N, Q, h*w)
         else:
             q = self.query(cond).reshape(N, self.queries, self.key_dim)  # (N, Q, d_k)
             # q . key(pixel) with a 1x1-conv key = (W_k^T q) . rgb + q . b_k: project the query into RGB instead of
@@ -122,7 +122,7 @@ class PixelQuery(nn.Module):
             q_rgb = torch.einsum("nqd,dc->nqc", q, self.key.weight[:, :, 0, 0])  # (N, Q, 3)
             logit = torch.einsum("nqc,ncp->nqp", q_rgb, pix) + (q @ self.key.bias)[..., None]  # (N, Q, h*w)
             logit = logit * self.log_scale.exp() + self.pos.repeat(N // self.cameras, 1, 1)
-        att = logit.softmax(-1)  # (N, Q, h*w)
+            att = logit.softmax(-1)  # (N, Q, h*w)
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=images.device), torch.linspace(-1, 1, w, device=images.device),
                                 indexing="ij")
         grid = torch.stack([xs.flatten(), ys.flatten()], -1).to(images.dtype)  # (h*w, 2)
@@ -131,11 +131,19 @@ class PixelQuery(nn.Module):
         tok = self.out(torch.cat([xy, rgb], -1).flatten(1))  # (N, D)
         return (tok, att) if return_attention else tok
 
+    @staticmethod
+    def _palette_attention(q: Tensor, near: Tensor, scale: Tensor, pos: Tensor) -> Tensor:
+        """q (N, Q, K) distributions over the palette, near (N, P) -> attention (N, Q, P) over the pixels."""
+        logit = (q * scale).gather(2, near[:, None].expand(-1, q.shape[1], -1)) + pos  # (N, Q, P)
+        return logit.softmax(-1)
+
     @torch.no_grad()
     def init_palette(self, frames: Tensor, iters: int = 30, levels: int = 15, seed: int = 0) -> Tensor:
-        """Set the palette to a k-means of the *distinct* colours of ``frames`` (N, 3, H, W) in [0, 1], each quantized
-        to ``levels`` steps per channel: counting distinct colours rather than pixels keeps the few pixels of a small
-        block from being outvoted by the table. Deterministic in ``seed``; returns the palette (K, 3)."""
+        """Set the palette to a k-means, in the key space (``palette_features``), of the *distinct* colours of ``frames``
+        (N, 3, H, W) in [0, 1], each quantized to ``levels`` steps per channel: counting distinct colours rather than
+        pixels keeps the few pixels of a small block from being outvoted by the table. Farthest-point initialisation,
+        so a colour far from all others (a block's) gets its own entry. Deterministic in ``seed``; returns the palette
+        (K, 4)."""
         if not self.palette_size:
             raise ConfigError("PixelQuery.init_palette: built without a palette (policy.spatial_palette=0)")
         if frames.ndim != 4 or frames.shape[1] != 3:
@@ -145,15 +153,65 @@ class PixelQuery(nn.Module):
         if len(colours) < K:
             raise DataError(f"PixelQuery.init_palette: the frames hold {len(colours)} distinct colours, fewer than "
                             f"policy.spatial_palette={K}; use a smaller palette or more frames")
+        x = palette_features(colours)  # (U, 4)
         g = torch.Generator().manual_seed(seed)
-        c = colours[torch.randperm(len(colours), generator=g)[:K]].clone()  # (K, 3)
+        first = int(torch.randint(len(x), (1,), generator=g))
+        c, d = [x[first]], (x - x[first]).pow(2).sum(-1)  # farthest-point seeding
+        for _ in range(K - 1):
+            j = int(d.argmax())
+            c.append(x[j])
+            d = torch.minimum(d, (x - x[j]).pow(2).sum(-1))
+        c = torch.stack(c)  # (K, 4)
         for _ in range(iters):
-            a = torch.cdist(colours, c).argmin(1)  # (U,)
+            a = torch.cdist(x, c).argmin(1)  # (U,)
             for k in range(K):
                 if bool((a == k).any()):
-                    c[k] = colours[a == k].mean(0)
+                    c[k] = x[a == k].mean(0)
         self.palette.copy_(c)
+        self._lut = None
         return c.clone()
+
+    @torch.no_grad()
+    def nearest(self, pix: Tensor) -> Tensor:
+        """pix (N, 3, P) in [0, 1] -> (N, P) int64: the index of each pixel's nearest palette entry in the key space.
+
+        A lookup table over the 256^3 8-bit colours (built once per palette, 16 MB), so a frame costs one gather: the
+        frames are 8-bit renders, and any other input is rounded to the nearest 8-bit colour first."""
+        if self._lut is None or self._lut_of is not self.palette or self._lut_version != self.palette._version:
+            self._lut = self._nearest_direct(_RGB8_GRID().to(self.palette.device)).to(torch.uint8)  # (256^3,)
+            self._lut_of, self._lut_version = self.palette, self.palette._version
+        q = (pix.clamp(0, 1) * 255 + 0.5).to(torch.int64)  # (N, 3, P)
+        return self._lut[(q[:, 0] << 16) | (q[:, 1] << 8) | q[:, 2]].long()
+
+    def _nearest_direct(self, rgb: Tensor) -> Tensor:
+        """rgb (M, 3) -> (M,) nearest palette index, in chunks: argmin_k ||f - c_k||^2 = argmax_k (2 f . c_k - ||c_k||^2)."""
+        c = self.palette.float()  # (K, 4)
+        bias = -c.pow(2).sum(-1)
+        return torch.cat([torch.addmm(bias, palette_features(rgb[s:s + (1 << 20)].float()), 2.0 * c.t()).argmax(-1)
+                          for s in range(0, len(rgb), 1 << 20)])
+
+
+def palette_features(rgb: Tensor) -> Tensor:
+    """(..., 3) RGB in [0, 1] -> (..., 4): chromaticity rgb / (r + g + b + 0.15) and 0.3 x brightness (r + g + b) / 3.
+
+    The palette key's space. A face of a block in shadow and one in light differ mostly in brightness, so chromaticity
+    keeps a block's shades in one palette entry, while the small brightness term still tells the greys (table, bin,
+    robot) apart. In RGB, a k-means over the suite's frames merged orange with yellow: an "orange" query then found
+    the yellow block (grounding warmup, orange 27% within 3 cm against 73% here)."""
+    s = rgb.sum(-1, keepdim=True)
+    return torch.cat([rgb / (s + 0.15), 0.3 * s / 3], -1)
+
+
+_GRID = None
+
+
+def _RGB8_GRID() -> Tensor:
+    """Every 8-bit colour as (256^3, 3) floats in [0, 1], index r << 16 | g << 8 | b (built once per process)."""
+    global _GRID
+    if _GRID is None:
+        v = torch.arange(256, dtype=torch.float32) / 255
+        _GRID = torch.stack(torch.meshgrid(v, v, v, indexing="ij"), -1).reshape(-1, 3)
+    return _GRID
 
 
 class ObservationEncoder(nn.Module):
@@ -168,17 +226,21 @@ class ObservationEncoder(nn.Module):
         self.text = TextEncoder(d, kind=policy_cfg.text_kind)
         self.spatial_stage = int(policy_cfg.spatial_stage)
         self.spatial_source = getattr(policy_cfg, "spatial_source", "stage")
-        self.spatial = None
-        if policy_cfg.spatial_queries > 0 and self.spatial_source == "pixels":
+        self.spatial = None  # the instruction-queried readout (pixels: PixelQuery; stage: SpatialQuery)
+        self.spatial_stage_query = None  # spatial_source=both: the stage-map readout beside the pixel one
+        if policy_cfg.spatial_queries > 0 and self.spatial_source in ("pixels", "both"):
             self.spatial = PixelQuery(d, policy_cfg.spatial_queries, cameras, image_size,
                                       palette=getattr(policy_cfg, "spatial_palette", 0))
+            if self.spatial_source == "both":
+                self.spatial_stage_query = SpatialQuery(self.vision.stage_channels(self.spatial_stage), d, policy_cfg.spatial_queries)
         elif policy_cfg.spatial_queries > 0:
             self.spatial = SpatialQuery(self.vision.stage_channels(self.spatial_stage), d, policy_cfg.spatial_queries)
         self.fuse = nn.Sequential(nn.Linear(self.num_tokens * d, d), nn.SiLU(), nn.Linear(d, d), nn.LayerNorm(d))
 
     @property
     def num_tokens(self) -> int:
-        return (2 if self.spatial is not None else 1) * self.cameras + 2
+        readouts = (self.spatial is not None) + (self.spatial_stage_query is not None)
+        return (1 + readouts) * self.cameras + 2
 
     def forward(self, images: Tensor, proprio: Tensor, instructions: list[str], return_tokens: bool = False,
                 mask: Tensor | None = None):
@@ -226,7 +288,10 @@ class ObservationEncoder(nn.Module):
         if self.spatial is not None:
             cond = lang[:, None].expand(B, T * self.cameras, self.dim).reshape(-1, self.dim)  # (B*T*V, D)
             cond = cond if keep is None else cond[keep]  # (n, D)
-            parts = [scatter(self.spatial(fmap, cond)).reshape(B, T, self.cameras, self.dim) + self.view_emb]  # (B, T, V, D)
+            src = frames if self.spatial_source == "both" else fmap  # both: the pixel query reads the frame
+            parts = [scatter(self.spatial(src, cond)).reshape(B, T, self.cameras, self.dim) + self.view_emb]  # (B, T, V, D)
+            if self.spatial_stage_query is not None:  # and the stage-map query the conv features
+                parts.append(scatter(self.spatial_stage_query(fmap, cond)).reshape(B, T, self.cameras, self.dim) + self.view_emb)
         v, fmap = scatter(v), (images.flatten(0, 2) if self.spatial_source == "pixels" else scatter(fmap))
         v = v.reshape(B, T, self.cameras, self.dim) + self.view_emb  # (B, T, V, D)
         p = self.proprio(proprio.float())[:, :, None]  # (B, T, 1, D)

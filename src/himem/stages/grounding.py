@@ -8,16 +8,17 @@ and III (docs/stage3.md). This warmup asks the question directly and cheaply, be
             event (models/subgoal.py: gripper_events): the scene as it starts, before the arm gives the answer away
     target  y = p_{s_0}[position dims]: the end-effector position at that event (minus the training targets' mean,
             over one scale for every dim: their largest std)
-    model   the encoder's TextEncoder + PixelQuery (policy.spatial_source=pixels) on every view of the frame, and a
+    model   the encoder's TextEncoder + PixelQuery (policy.spatial_source=pixels or both) on every view of the frame, and a
             small head G: ((V + 1) * D) -> P on the views' tokens and the instruction embedding
     loss    L_ground = || G(...) - y ||^2
 
 Only the pixel query and the text encoder are trained here (no conv: 1000 steps of 128 frames took 84 s on one thread),
 and they initialise the LatentPolicy's ``encoder.spatial`` / ``encoder.text``; the head is dropped. The targets come
 from the demonstrations' own proprio and gripper commands, no labels. Checkpoints in RUN/stage2/ground (resumable).
-How well it converges varies from run to run (pick_place held-out 25-74% over seeds; docs/stage3.md "Sixth session"),
-so no preset turns it on yet. The validation episodes' frames give ``val/within_3cm``: the fraction of held-out predictions within 3 cm (position
-units are the store's: metres in the built-in suite).
+With the RGB palette and 2 queries it converged in some runs only (pick_place held-out 25-74% over seeds); with the
+chromaticity palette and 4 queries, 74-100% over 4 seeds (docs/stage3.md "Seventh session"). The validation episodes'
+frames give ``val/within_3cm``: the fraction of held-out predictions within 3 cm (position units are the store's:
+metres in the built-in suite).
 """
 
 from __future__ import annotations
@@ -96,7 +97,7 @@ class GroundingModel(nn.Module):
         from himem.models.encoder import PixelQuery
 
         if not isinstance(encoder.spatial, PixelQuery):
-            raise ConfigError("policy.ground_steps > 0 trains the pixel query: set policy.spatial_source=pixels and "
+            raise ConfigError("policy.ground_steps > 0 trains the pixel query: set policy.spatial_source=pixels (or both) and "
                               "policy.spatial_queries >= 1 (or policy.ground_steps=0)")
         self.text, self.spatial, self.cameras = encoder.text, encoder.spatial, encoder.cameras
         d = encoder.dim
