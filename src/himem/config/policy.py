@@ -98,9 +98,10 @@ class PolicyConfig:
 PRESETS = {
     "tiny": PolicyConfig(hidden_dim=32, image_widths=[8, 16], spatial_queries=1, planner_layers=1, planner_heads=2, executor_hidden=32, executor_layers=1),
     # cpu: 2 spatial queries over the stage-3 map (4 x 4 at 32 px): where the named object is (models/encoder.py). The
-    # palette-keyed pixel query with the grounding warmup (policy.spatial_source=pixels policy.spatial_palette=16
-    # policy.ground_steps=1000) gave pick_place 77% in one run and 33% in the next (the warmup converges in some runs
-    # only; docs/stage3.md "Sixth session"), so it is an option, not the default, until it is stable
+    # pixel query with the chromaticity palette, 4 queries and the grounding warmup (policy.spatial_source=pixels
+    # policy.spatial_queries=4 policy.spatial_palette=16 policy.ground_steps=1000) solves pick_place from a fresh clone
+    # (90% / 87% with / without memory, run F) but loses the memory tasks (mean M(1) 30% / 28%) and takes 32 min
+    # (docs/stage3.md "Seventh session"), so it is an option, not the default
     "cpu": PolicyConfig(hidden_dim=128, image_widths=[32, 64, 64, 64], spatial_queries=2, planner_layers=2, planner_heads=4, executor_hidden=256),
     # paper: qwen_path must be set on the command line (policy.qwen_path=DIR); __post_init__ runs on the preset, so the
     # preset keeps a placeholder that names what belongs there.
