@@ -301,9 +301,11 @@ class ObservationEncoder(nn.Module):
 
 
 def init_palette_from_store(encoder: ObservationEncoder, store, cameras, image_size: int, episodes, frames_per_episode: int = 4,
-                            seed: int = 0) -> Tensor | None:
+                            seed: int = 0, max_episodes: int = 160) -> Tensor | None:
     """If the encoder keys pixels by a palette (policy.spatial_palette > 0), set it from the frames of ``episodes``
-    (``frames_per_episode`` evenly spaced frames of every view of each); deterministic. Returns the palette or None."""
+    (``frames_per_episode`` evenly spaced frames of every view of each, from at most ``max_episodes`` evenly spaced
+    episodes: a read decompresses a whole episode, ~40 ms each, and 160 episodes x 4 frames x the views hold the
+    store's colours); deterministic. Returns the palette or None."""
     q = getattr(encoder, "spatial", None)
     if not isinstance(q, PixelQuery) or not q.palette_size:
         return None
@@ -311,9 +313,12 @@ def init_palette_from_store(encoder: ObservationEncoder, store, cameras, image_s
 
     from himem.data.transforms import frames_to_tensor
 
+    episodes = list(episodes)
+    if len(episodes) > max_episodes:  # evenly spaced, so every task of a multi-task store is in the sample
+        episodes = [episodes[k] for k in np.linspace(0, len(episodes) - 1, max_episodes).round().astype(int)]
     frames = []
     for i in episodes:
-        e = store.read_episode(i)
+        e = store.read_episode(i, cameras=list(cameras))
         for c in cameras:
             im = np.asarray(e.images[c])  # (T, H, W, 3)
             frames.append(frames_to_tensor(im[np.linspace(0, len(im) - 1, frames_per_episode).round().astype(int)], image_size))
