@@ -113,8 +113,8 @@ class PixelQuery(nn.Module):
             near = self.nearest(pix)  # (N, h*w) nearest palette entry of every pixel
             ql = self.query(cond).reshape(N, self.queries, self.palette_size)  # (N, Q, K) palette logits
             scale = 5.0 * self.log_scale.exp()  # 13.6 at init: a pixel of the wanted colour outweighs ~1e5 others
-            pos = self.pos.repeat(N // self.cameras, 1, 1)  # (N, Q, h*w)
-            att = self._palette_attention(ql.softmax(-1), near, scale, pos)  # (N, Q, h*w)
+            logit = (ql.softmax(-1) * scale).gather(2, near[:, None].expand(N, self.queries, h * w))  # (N, Q, h*w)
+            att = (logit + self.pos.repeat(N // self.cameras, 1, 1)).softmax(-1)  # (N, Q, h*w)
         else:
             q = self.query(cond).reshape(N, self.queries, self.key_dim)  # (N, Q, d_k)
             # q . key(pixel) with a 1x1-conv key = (W_k^T q) . rgb + q . b_k: project the query into RGB instead of
@@ -130,12 +130,6 @@ class PixelQuery(nn.Module):
         rgb = torch.einsum("nqp,ncp->nqc", att, pix)  # (N, Q, 3) attended colour
         tok = self.out(torch.cat([xy, rgb], -1).flatten(1))  # (N, D)
         return (tok, att) if return_attention else tok
-
-    @staticmethod
-    def _palette_attention(q: Tensor, near: Tensor, scale: Tensor, pos: Tensor) -> Tensor:
-        """q (N, Q, K) distributions over the palette, near (N, P) -> attention (N, Q, P) over the pixels."""
-        logit = (q * scale).gather(2, near[:, None].expand(-1, q.shape[1], -1)) + pos  # (N, Q, P)
-        return logit.softmax(-1)
 
     @torch.no_grad()
     def init_palette(self, frames: Tensor, iters: int = 30, levels: int = 15, seed: int = 0) -> Tensor:
@@ -167,8 +161,7 @@ class PixelQuery(nn.Module):
             for k in range(K):
                 if bool((a == k).any()):
                     c[k] = x[a == k].mean(0)
-        self.palette.copy_(c)
-        self._lut = None
+        self.palette.copy_(c)  # bumps the buffer's version: nearest() rebuilds its table
         return c.clone()
 
     @torch.no_grad()
@@ -178,17 +171,16 @@ class PixelQuery(nn.Module):
         A lookup table over the 256^3 8-bit colours (built once per palette, 16 MB), so a frame costs one gather: the
         frames are 8-bit renders, and any other input is rounded to the nearest 8-bit colour first."""
         if self._lut is None or self._lut_of is not self.palette or self._lut_version != self.palette._version:
-            self._lut = self._nearest_direct(_RGB8_GRID().to(self.palette.device)).to(torch.uint8)  # (256^3,)
+            self._lut = torch.cat([self._nearest_direct(_rgb8(s, s + (1 << 20), self.palette.device)).to(torch.uint8)
+                                   for s in range(0, 1 << 24, 1 << 20)])  # (256^3,), chunked: no 200 MB colour grid
             self._lut_of, self._lut_version = self.palette, self.palette._version
         q = (pix.clamp(0, 1) * 255 + 0.5).to(torch.int64)  # (N, 3, P)
         return self._lut[(q[:, 0] << 16) | (q[:, 1] << 8) | q[:, 2]].long()
 
     def _nearest_direct(self, rgb: Tensor) -> Tensor:
-        """rgb (M, 3) -> (M,) nearest palette index, in chunks: argmin_k ||f - c_k||^2 = argmax_k (2 f . c_k - ||c_k||^2)."""
+        """rgb (M, 3) -> (M,) nearest palette index: argmin_k ||f - c_k||^2 = argmax_k (2 f . c_k - ||c_k||^2)."""
         c = self.palette.float()  # (K, 4)
-        bias = -c.pow(2).sum(-1)
-        return torch.cat([torch.addmm(bias, palette_features(rgb[s:s + (1 << 20)].float()), 2.0 * c.t()).argmax(-1)
-                          for s in range(0, len(rgb), 1 << 20)])
+        return torch.addmm(-c.pow(2).sum(-1), palette_features(rgb.float()), 2.0 * c.t()).argmax(-1)
 
 
 def palette_features(rgb: Tensor) -> Tensor:
@@ -202,16 +194,10 @@ def palette_features(rgb: Tensor) -> Tensor:
     return torch.cat([rgb / (s + 0.15), 0.3 * s / 3], -1)
 
 
-_GRID = None
-
-
-def _RGB8_GRID() -> Tensor:
-    """Every 8-bit colour as (256^3, 3) floats in [0, 1], index r << 16 | g << 8 | b (built once per process)."""
-    global _GRID
-    if _GRID is None:
-        v = torch.arange(256, dtype=torch.float32) / 255
-        _GRID = torch.stack(torch.meshgrid(v, v, v, indexing="ij"), -1).reshape(-1, 3)
-    return _GRID
+def _rgb8(start: int, stop: int, device) -> Tensor:
+    """The 8-bit colours with index r << 16 | g << 8 | b in [start, stop) as (stop - start, 3) floats in [0, 1]."""
+    i = torch.arange(start, stop, device=device)
+    return torch.stack([(i >> 16) & 255, (i >> 8) & 255, i & 255], -1).float() / 255
 
 
 class ObservationEncoder(nn.Module):
