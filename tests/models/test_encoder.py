@@ -107,6 +107,38 @@ def test_palette_query_finds_the_queried_colour_and_gradients_reach_the_query():
     assert "palette" in pq.state_dict() and not pq.palette.requires_grad  # fixed at init, saved with the checkpoint
 
 
+def test_chained_palette_query_looks_for_the_colour_query_0_found():
+    """spatial_chain: query 0 is steered to a fixed place (the 'pedestal'), finds the colour there, and query 1, whose
+    own logits prefer no colour, attends to the *other* pixel of that colour (the inhibition keeps it off the pedestal);
+    gradients reach beta, the inhibition and query 0."""
+    pq = PixelQuery(dim=2, queries=2, cameras=1, image_size=8, palette=3, chain=True)
+    with torch.no_grad():
+        pq.palette.copy_(palette_features(torch.tensor([[0.5, 0.5, 0.5], [0.9, 0.1, 0.1], [0.1, 0.1, 0.9]])))  # table, red, blue
+        pq.query.weight.zero_()
+        pq.query.bias.zero_()
+        pq.query.bias[1:3] = 3.0  # query 0 prefers the block colours (red, blue) over the table
+        pq.pos.zero_()
+        pq.pos[0, 0] = -30.0
+        pq.pos[0, 0, 0 * 8 + 7] = 0.0  # query 0 only looks at pixel (0, 7): the pedestal; query 1 has no position bias
+    cond = torch.zeros(2, 2)
+    img = torch.full((2, 3, 8, 8), 0.5)
+    red, blue = torch.tensor([0.9, 0.1, 0.1]), torch.tensor([0.1, 0.1, 0.9])
+    img[:, :, 5, 2], img[:, :, 5, 6] = red[None, :], blue[None, :]  # the two candidates, same places in both frames
+    img[0, :, 0, 7], img[1, :, 0, 7] = blue, red  # the cue on the pedestal differs
+    tok, att, colour = pq(img, cond, return_attention=True, return_colour=True)
+    assert colour.shape == (2, 3) and torch.allclose(colour.sum(-1), torch.ones(2))
+    assert int(colour[0].argmax()) == 2 and int(colour[1].argmax()) == 1  # query 0 read the pedestal's colour
+    assert int(att[0, 1].argmax()) == 5 * 8 + 6 and int(att[1, 1].argmax()) == 5 * 8 + 2  # query 1 found the match
+    (tok * torch.randn_like(tok)).sum().backward()
+    assert pq.chain_beta.grad.abs().sum() > 0 and pq.chain_inhibit.grad.abs().sum() > 0 and pq.query.bias.grad[:3].abs().sum() > 0
+    plain = PixelQuery(dim=2, queries=2, cameras=1, image_size=8, palette=3)
+    plain.load_state_dict({k: v for k, v in pq.state_dict().items() if not k.startswith("chain_")})
+    _, att_plain = plain(img, cond, return_attention=True)
+    assert torch.allclose(att_plain[0, 1], att_plain[1, 1])  # without the chain query 1 cannot tell the frames apart
+    with pytest.raises(ConfigError, match="palette"):
+        PixelQuery(dim=2, queries=2, cameras=1, image_size=8, chain=True)
+
+
 def test_palette_key_keeps_a_blocks_shades_together_and_tells_orange_from_yellow():
     """The key space is chromaticity + a little brightness: a block's lit and shadowed faces share an entry, orange and
     yellow (close in RGB) do not, and the lookup table gives exactly the direct nearest-entry computation."""
@@ -144,6 +176,10 @@ def test_palette_needs_the_pixel_source():
         _cfg(spatial_queries=1, spatial_source="pixels", spatial_palette=-1)
     with pytest.raises(ConfigError, match="policy.spatial_palette"):
         _cfg(spatial_queries=1, spatial_source="pixels", spatial_palette=300)  # the lookup table holds uint8 indices
+    with pytest.raises(ConfigError, match="policy.spatial_chain"):
+        _cfg(spatial_queries=1, spatial_source="pixels", spatial_palette=8, spatial_chain=True)  # nothing to chain to
+    with pytest.raises(ConfigError, match="policy.spatial_chain"):
+        _cfg(spatial_queries=2, spatial_source="pixels", spatial_chain=True)  # no palette
 
 
 @pytest.mark.parametrize(("queries", "source"), [(0, "stage"), (2, "stage"), (2, "pixels"), (2, "both")])

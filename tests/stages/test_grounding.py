@@ -9,7 +9,7 @@ import torch
 from himem.config import apply_overrides, get_preset
 from himem.data.schema import Episode
 from himem.data.store import EpisodeStore
-from himem.errors import ConfigError
+from himem.errors import ConfigError, DataError
 from himem.train.checkpoint import latest_checkpoint, load_checkpoint
 
 torch.set_num_threads(1)
@@ -34,7 +34,10 @@ def _episode(rng, T: int = 8, size: int = 16) -> Episode:
         xy = home + (goal - home) * min(1.0, t / s0)
         prop.append(np.array([*xy, 0.05 if t < s0 else 0.02, 0.0, 1.0 if t < s0 else 0.0], np.float32))
         act.append(np.array([0, 0, 0, 1.0 if t < s0 else -1.0], np.float32))  # the gripper closes at s0
-    return Episode(images={"front": np.stack([img] * T), "wrist": np.stack([img] * T)}, proprio=np.stack(prop),
+    grasp = np.full((size, size, 3), 120, np.uint8)  # the wrist view at and after the grasp: the block fills its centre
+    grasp[5:11, 5:11] = COLOURS[name]
+    wrist = np.stack([img] * s0 + [grasp] * (T - s0))
+    return Episode(images={"front": np.stack([img] * T), "wrist": wrist}, proprio=np.stack(prop),
                    action=np.stack(act), instruction=f"put the {name} block in the bin", task="pick_named", fps=10.0)
 
 
@@ -94,6 +97,32 @@ def test_grounding_warmup_learns_the_named_block_and_resumes(store, tmp_path):
     assert trained >= 0.8 and before < 0.4, (before, trained)
 
 
+def test_colour_target_is_what_the_wrist_camera_sees_at_the_grasp_and_the_chained_warmup_learns_it(store, tmp_path):
+    from himem.models.encoder import ObservationEncoder, init_palette_from_store
+    from himem.stages.grounding import GroundingFrames, GroundingModel, colour_accuracy, ground
+
+    torch.manual_seed(0)
+    cfg = _cfg(store, "policy.spatial_queries=2", "policy.spatial_chain=true", "policy.ground_colour_weight=1",
+               "policy.ground_steps=150", "policy.ground_batch=32", "policy.ground_lr=1e-2", "policy.ground_frames=1")
+    train, val = list(range(20)), list(range(20, 24))
+    enc = ObservationEncoder(cfg.policy, 2, 5, 16)
+    init_palette_from_store(enc, store, cfg.data.cameras, 16, train)
+    ds = GroundingFrames(store, train, cfg.data.cameras, 16, cfg.memory, frames=1, colour_of=enc.spatial)
+    named = [next(c for c in COLOURS if c in ins) for ins in ds.instructions]
+    entry = {c: int(enc.spatial.nearest(torch.tensor(COLOURS[c], dtype=torch.float32).reshape(1, 3, 1) / 255)[0, 0]) for c in COLOURS}
+    assert ds.colour.tolist() == [entry[c] for c in named]  # the grasped block's palette entry, not the table's
+    assert "colour" in ds[0] and len(set(entry.values())) == 3
+    before = colour_accuracy(GroundingModel(enc, 3, colour_weight=1.0), ds)
+    m = ground(cfg, tmp_path / "run", enc, store, train, val, progress=False)
+    assert m["train/colour_acc"] >= 0.9 and before < 0.7, (before, m)
+    assert "val/colour_acc" in m
+    with pytest.raises(DataError, match="ground_colour_camera"):
+        GroundingFrames(store, train, cfg.data.cameras, 16, cfg.memory, frames=1, colour_of=enc.spatial, colour_camera="left")
+
+
 def test_ground_steps_needs_the_pixel_query():
     with pytest.raises(ConfigError, match="policy.ground_steps"):
         apply_overrides(get_preset("tiny"), ["policy.ground_steps=10"])  # spatial_source=stage
+    with pytest.raises(ConfigError, match="policy.ground_colour_weight"):
+        apply_overrides(get_preset("tiny"), ["policy.spatial_source=pixels", "policy.spatial_queries=1", "policy.spatial_palette=4",
+                                             "policy.ground_colour_weight=1"])  # no warmup to train it in

@@ -22,12 +22,19 @@ class PolicyConfig:
     #                                                        (memory.spatial_read then reads the stage map)
     spatial_palette: int = 0  # spatial_source=pixels|both: key each pixel by the nearest of this many palette colours (a k-means of
     #                           the store's distinct colours, set at Stage II init) instead of a linear map of RGB; 0 = linear
+    spatial_chain: bool = False  # spatial_palette > 0: colour, then place. Pixel query 0 finds a colour (its attended palette
+    #                              distribution c); queries 1.. attend by the instruction *and* c, so "the block that looks like
+    #                              the one on the pedestal" is two one-hop queries instead of one query that must learn both
     ground_steps: int = 0  # Stage II grounding warmup (stages/grounding.py): steps training the pixel query + text encoder on
     #                        single frames to point at the next grasp; needs spatial_source=pixels or both; 0 = off
     ground_frames: int = 3  # grounding warmup: the first this many frames of each episode (before the arm moves: later
     #                         frames let the query follow the gripper to the grasp instead of finding the named block); 0 = all
     ground_batch: int = 128  # grounding warmup: frames per step
     ground_lr: float = 3e-3  # grounding warmup: peak learning rate
+    ground_colour_weight: float = 0.0  # grounding warmup: weight of a second target, the colour of what is grasped, for pixel
+    #                                    query 0's attended palette distribution (cross-entropy); the colour is the most common
+    #                                    palette entry in the centre (S/4 x S/4) of ground_colour_camera's frame at the grasp; 0 = off
+    ground_colour_camera: str = "wrist"  # grounding warmup: the camera that sees the grasped object at its centre (a wrist camera)
     planner: Literal["small", "qwen"] = "small"  # planner backbone: small transformer (CPU) or Qwen3-VL (extra `qwen`)
     planner_layers: int = 2  # small planner: transformer layers over the per-step tokens
     planner_heads: int = 4  # small planner: attention heads (must divide hidden_dim)
@@ -67,6 +74,14 @@ class PolicyConfig:
         check(self.ground_steps == 0 or (self.spatial_source in ("pixels", "both") and self.spatial_queries > 0), f"{w}.ground_steps",
               f"the grounding warmup trains the pixel query: it needs policy.spatial_source=pixels|both and policy.spatial_queries >= 1 "
               f"(got spatial_source={self.spatial_source!r}, spatial_queries={self.spatial_queries}); or set ground_steps=0")
+        check(not self.spatial_chain or (self.spatial_palette > 0 and self.spatial_queries >= 2), f"{w}.spatial_chain",
+              f"colour-then-place chains palette queries: it needs policy.spatial_palette >= 1 and policy.spatial_queries >= 2 "
+              f"(got spatial_palette={self.spatial_palette}, spatial_queries={self.spatial_queries}); or set spatial_chain=false")
+        check(self.ground_colour_weight >= 0, f"{w}.ground_colour_weight", f"expected >= 0 (0 = off), got {self.ground_colour_weight}")
+        check(self.ground_colour_weight == 0 or (self.ground_steps > 0 and self.spatial_palette > 0), f"{w}.ground_colour_weight",
+              f"the colour target trains pixel query 0's palette distribution in the grounding warmup: it needs policy.ground_steps >= 1 "
+              f"and policy.spatial_palette >= 1 (got ground_steps={self.ground_steps}, spatial_palette={self.spatial_palette}); "
+              "or set ground_colour_weight=0")
         check(self.ground_frames >= 0, f"{w}.ground_frames", f"expected >= 0 (0 = every frame before the first event), got {self.ground_frames}")
         check(self.ground_batch >= 1, f"{w}.ground_batch", f"expected >= 1, got {self.ground_batch}")
         check(self.ground_lr > 0, f"{w}.ground_lr", f"expected > 0, got {self.ground_lr}")

@@ -85,7 +85,8 @@ class PixelQuery(nn.Module):
     (docs/stage3.md "Seventh session").
     """
 
-    def __init__(self, dim: int, queries: int, cameras: int, image_size: int, key_dim: int = 16, palette: int = 0):
+    def __init__(self, dim: int, queries: int, cameras: int, image_size: int, key_dim: int = 16, palette: int = 0,
+                 chain: bool = False):
         super().__init__()
         self.queries, self.key_dim, self.cameras = queries, key_dim, cameras
         self.palette_size = int(palette)
@@ -96,14 +97,22 @@ class PixelQuery(nn.Module):
             self.register_buffer("palette", torch.rand(self.palette_size, 4))  # (K, 4) in the key space (palette_features)
             self._lut, self._lut_of, self._lut_version = None, None, -1  # nearest-entry lookup table (built on first use)
             self.query = nn.Linear(dim, queries * self.palette_size)  # cond -> palette logits per query
+            # chain: queries 1.. add beta_q * log(query 0's attended palette distribution) to their logits (colour, then place)
+            self.chain_beta = nn.Parameter(torch.ones(queries - 1)) if chain else None
+            # and subtract gamma_q x query 0's attention (peak 1) from their pixel logits: "that colour, somewhere else"
+            # (init 4: learned from 0 it went negative, and the warmup found the matching block less often: 46% vs 50%)
+            self.chain_inhibit = nn.Parameter(torch.full((queries - 1,), 4.0)) if chain else None
         else:
+            if chain:
+                raise ConfigError("PixelQuery(chain=True) chains palette distributions: it needs palette >= 1 (policy.spatial_palette)")
+            self.chain_beta = self.chain_inhibit = None
             self.key = nn.Conv2d(3, key_dim, 1)  # per-pixel colour key
             self.query = nn.Linear(dim, queries * key_dim)  # cond -> a colour direction per query (its bias: the fixed part)
         self.pos = nn.Parameter(torch.zeros(cameras, queries, image_size * image_size))  # per-view position bias
         self.log_scale = nn.Parameter(torch.tensor(1.0))  # attention temperature
         self.out = nn.Sequential(nn.Linear(queries * 5, dim), nn.SiLU(), nn.Linear(dim, dim), nn.LayerNorm(dim))
 
-    def forward(self, images: Tensor, cond: Tensor, return_attention: bool = False):
+    def forward(self, images: Tensor, cond: Tensor, return_attention: bool = False, return_colour: bool = False):
         N, _, h, w = images.shape
         if N % self.cameras or h * w != self.pos.shape[-1]:
             raise DataError(f"PixelQuery: expected (M*V, 3, H, W) with V={self.cameras} and H*W={self.pos.shape[-1]}, "
@@ -113,8 +122,20 @@ class PixelQuery(nn.Module):
             near = self.nearest(pix)  # (N, h*w) nearest palette entry of every pixel
             ql = self.query(cond).reshape(N, self.queries, self.palette_size)  # (N, Q, K) palette logits
             scale = 5.0 * self.log_scale.exp()  # 13.6 at init: a pixel of the wanted colour outweighs ~1e5 others
-            logit = (ql.softmax(-1) * scale).gather(2, near[:, None].expand(N, self.queries, h * w))  # (N, Q, h*w)
-            att = (logit + self.pos.repeat(N // self.cameras, 1, 1)).softmax(-1)  # (N, Q, h*w)
+            pos = self.pos.repeat(N // self.cameras, 1, 1)  # (N, Q, h*w)
+
+            def attend(lq: Tensor, p: Tensor) -> Tensor:  # palette logits (N, q, K), position bias (N, q, h*w) -> (N, q, h*w)
+                return ((lq.softmax(-1) * scale).gather(2, near[:, None].expand(N, lq.shape[1], h * w)) + p).softmax(-1)
+
+            if self.chain_beta is None:
+                att = attend(ql, pos)  # (N, Q, h*w)
+                colour = None
+            else:  # query 0 finds a colour; the others look for it (and for what the instruction says)
+                att0 = attend(ql[:, :1], pos[:, :1])  # (N, 1, h*w)
+                colour = att0.new_zeros(N, self.palette_size).scatter_add_(1, near, att0[:, 0])  # (N, K) attended palette dist.
+                rest = ql[:, 1:] + self.chain_beta[:, None] * colour.add(1e-3).log()[:, None]  # (N, Q-1, K)
+                seen = att0 / att0.amax(-1, keepdim=True)  # (N, 1, h*w), 1 where query 0 looked hardest
+                att = torch.cat([att0, attend(rest, pos[:, 1:] - self.chain_inhibit[:, None] * seen)], 1)  # (N, Q, h*w)
         else:
             q = self.query(cond).reshape(N, self.queries, self.key_dim)  # (N, Q, d_k)
             # q . key(pixel) with a 1x1-conv key = (W_k^T q) . rgb + q . b_k: project the query into RGB instead of
@@ -123,12 +144,19 @@ class PixelQuery(nn.Module):
             logit = torch.einsum("nqc,ncp->nqp", q_rgb, pix) + (q @ self.key.bias)[..., None]  # (N, Q, h*w)
             logit = logit * self.log_scale.exp() + self.pos.repeat(N // self.cameras, 1, 1)
             att = logit.softmax(-1)  # (N, Q, h*w)
+            near = None
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=images.device), torch.linspace(-1, 1, w, device=images.device),
                                 indexing="ij")
         grid = torch.stack([xs.flatten(), ys.flatten()], -1).to(images.dtype)  # (h*w, 2)
         xy = att @ grid  # (N, Q, 2) soft-argmax position in [-1, 1]
         rgb = torch.einsum("nqp,ncp->nqc", att, pix)  # (N, Q, 3) attended colour
         tok = self.out(torch.cat([xy, rgb], -1).flatten(1))  # (N, D)
+        if return_colour:  # query 0's attended palette distribution (N, K): the grounding warmup's colour target
+            if not self.palette_size:
+                raise ConfigError("PixelQuery: return_colour needs a palette (policy.spatial_palette >= 1)")
+            if colour is None:
+                colour = att.new_zeros(N, self.palette_size).scatter_add_(1, near, att[:, 0])
+            return (tok, att, colour) if return_attention else (tok, colour)
         return (tok, att) if return_attention else tok
 
     @torch.no_grad()
@@ -216,7 +244,8 @@ class ObservationEncoder(nn.Module):
         self.spatial_stage_query = None  # spatial_source=both: the stage-map readout beside the pixel one
         if policy_cfg.spatial_queries > 0 and self.spatial_source in ("pixels", "both"):
             self.spatial = PixelQuery(d, policy_cfg.spatial_queries, cameras, image_size,
-                                      palette=getattr(policy_cfg, "spatial_palette", 0))
+                                      palette=getattr(policy_cfg, "spatial_palette", 0),
+                                      chain=getattr(policy_cfg, "spatial_chain", False))
             if self.spatial_source == "both":
                 self.spatial_stage_query = SpatialQuery(self.vision.stage_channels(self.spatial_stage), d, policy_cfg.spatial_queries)
         elif policy_cfg.spatial_queries > 0:

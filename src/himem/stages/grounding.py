@@ -57,22 +57,36 @@ class GroundingFrames(Dataset):
     """One item per frame before a first gripper event: images (V, 3, S, S), instruction, target (P,) normalized."""
 
     def __init__(self, store: EpisodeStore, episodes: list[int], cameras, image_size: int, mcfg, frames: int = 0,
-                 target_stats: tuple[np.ndarray, np.ndarray] | None = None):
+                 target_stats: tuple[np.ndarray, np.ndarray] | None = None, colour_of=None, colour_camera: str = "wrist"):
+        """``colour_of`` (a palette PixelQuery, optional) adds ``colour``: per item, the most common palette entry in the
+        centre (S/4 x S/4) of ``colour_camera``'s frame at the episode's first gripper event (what is being grasped)."""
         from himem.data.transforms import frames_to_tensor
 
         spans = first_event_frames(store, episodes, mcfg)
         if not spans:
             raise DataError("grounding warmup: no episode has a gripper event (memory.gripper_dims); set policy.ground_steps=0")
-        imgs, instr, tgt = [], [], []
+        if colour_of is not None and colour_camera not in store.cameras:
+            raise DataError(f"policy.ground_colour_camera: the store has no camera {colour_camera!r} (it has "
+                            f"{', '.join(store.cameras)}); name the camera that sees the grasped object, or set ground_colour_weight=0")
+        imgs, instr, tgt, col = [], [], [], []
         for i, s0, pos in spans:
+            if colour_of is not None:  # the grasped object's colour, seen at the grasp
+                g = store.read_window(i, s0, s0 + 1, cameras=[colour_camera])
+                f = frames_to_tensor(np.asarray(g.images[colour_camera]), image_size)[0]  # (3, S, S)
+                a, b = image_size * 3 // 8, image_size * 5 // 8
+                near = colour_of.nearest(f[:, a:b, a:b].reshape(1, 3, -1))[0]  # (S/4 * S/4,)
+                c = int(torch.bincount(near, minlength=colour_of.palette_size).argmax())
             s0 = min(s0, frames) if frames > 0 else s0
             e = store.read_window(i, 0, s0, cameras=cameras)  # only the frames used (first_event_frames read no images)
             v = torch.stack([frames_to_tensor(np.asarray(e.images[c]), image_size) for c in cameras], 1)  # (s0, V, 3, S, S)
             imgs.append((v * 255).round().to(torch.uint8))
             instr += [e.instruction] * s0
             tgt.append(np.repeat(pos[None], s0, 0))
+            if colour_of is not None:
+                col += [c] * s0
         self.images = torch.cat(imgs)  # (N, V, 3, S, S) uint8
         self.instructions = instr
+        self.colour = torch.tensor(col, dtype=torch.long) if colour_of is not None else None  # (N,) palette entries
         y = torch.from_numpy(np.concatenate(tgt))  # (N, P)
         if target_stats is None:
             # one scale for every dim (the largest std), so the loss is a squared distance: a per-dim std would blow up
@@ -86,13 +100,16 @@ class GroundingFrames(Dataset):
         return len(self.target)
 
     def __getitem__(self, k: int) -> dict:
-        return {C.OBS_IMAGES: self.images[k].float() / 255.0, C.OBS_INSTRUCTION: self.instructions[k], "target": self.target[k]}
+        item = {C.OBS_IMAGES: self.images[k].float() / 255.0, C.OBS_INSTRUCTION: self.instructions[k], "target": self.target[k]}
+        if self.colour is not None:
+            item["colour"] = self.colour[k]
+        return item
 
 
 class GroundingModel(nn.Module):
     """The encoder's text encoder + pixel query on every view, then an MLP head on the views' tokens and the instruction."""
 
-    def __init__(self, encoder, position_dim: int):
+    def __init__(self, encoder, position_dim: int, colour_weight: float = 0.0):
         super().__init__()
         from himem.models.encoder import PixelQuery
 
@@ -102,19 +119,34 @@ class GroundingModel(nn.Module):
         self.text, self.spatial, self.cameras = encoder.text, encoder.spatial, encoder.cameras
         d = encoder.dim
         self.head = nn.Sequential(nn.Linear((self.cameras + 1) * d, d), nn.SiLU(), nn.Linear(d, position_dim))
+        self.colour_weight = float(colour_weight)
+        if self.colour_weight > 0 and not self.spatial.palette_size:
+            raise ConfigError("policy.ground_colour_weight > 0 trains pixel query 0's palette distribution: set policy.spatial_palette >= 1")
 
-    def predict(self, images: Tensor, instructions: list[str]) -> Tensor:
-        """images (B, V, 3, S, S), instructions len B -> (B, P) normalized positions."""
+    def predict(self, images: Tensor, instructions: list[str], return_colour: bool = False):
+        """images (B, V, 3, S, S), instructions len B -> (B, P) normalized positions [, (B, V, K) query 0's colour]."""
         B, V = images.shape[:2]
         lang = self.text(list(instructions))  # (B, D)
         cond = lang[:, None].expand(B, V, lang.shape[-1]).reshape(B * V, -1)  # (B*V, D), view index fastest
-        tok = self.spatial(images.flatten(0, 1), cond).reshape(B, -1)  # (B, V*D)
-        return self.head(torch.cat([tok, lang], -1))  # the instruction too: what to do with what the query found
+        out = self.spatial(images.flatten(0, 1), cond, return_colour=return_colour)
+        tok, colour = out if return_colour else (out, None)
+        pred = self.head(torch.cat([tok.reshape(B, -1), lang], -1))  # the instruction too: what to do with what the query found
+        return (pred, colour.reshape(B, V, -1)) if return_colour else pred
 
     def forward(self, batch: dict) -> tuple[Tensor, dict]:
-        pred = self.predict(batch[C.OBS_IMAGES], list(batch[C.OBS_INSTRUCTION]))
+        use_colour = self.colour_weight > 0 and "colour" in batch
+        out = self.predict(batch[C.OBS_IMAGES], list(batch[C.OBS_INSTRUCTION]), return_colour=use_colour)
+        pred, colour = out if use_colour else (out, None)
         loss = (pred - batch["target"]).pow(2).mean()
-        return loss, {"loss": float(loss.detach())}
+        metrics = {"loss_position": float(loss.detach())}
+        if use_colour:  # -log of the share of query 0's attention on the grasped object's palette colour, every view
+            c = batch["colour"].to(colour.device)[:, None, None].expand(*colour.shape[:2], 1)  # (B, V, 1)
+            lc = -colour.gather(2, c).clamp_min(1e-6).log().mean()
+            loss = loss + self.colour_weight * lc
+            metrics["loss_colour"] = float(lc.detach())
+            metrics["colour_acc"] = float((colour.argmax(-1) == c[..., 0]).float().mean())
+        metrics["loss"] = float(loss.detach())
+        return loss, metrics
 
 
 @torch.no_grad()
@@ -132,6 +164,19 @@ def within(model: GroundingModel, ds: GroundingFrames, radius: float = 0.03, bat
     return float((d < radius).float().mean()), float(d.median())
 
 
+@torch.no_grad()
+def colour_accuracy(model: GroundingModel, ds: GroundingFrames, batch: int = 256) -> float:
+    """Fraction of (item, view) pairs whose query-0 palette distribution peaks at the grasped object's colour."""
+    model.eval()
+    hits = []
+    for s in range(0, len(ds), batch):
+        idx = range(s, min(len(ds), s + batch))
+        _, colour = model.predict(ds.images[idx.start:idx.stop].float() / 255.0, [ds.instructions[i] for i in idx], True)
+        hits.append((colour.argmax(-1) == ds.colour[idx.start:idx.stop, None]).float().flatten())
+    model.train()
+    return float(torch.cat(hits).mean())
+
+
 def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps: list[int], val_eps: list[int],
            resume: bool = False, progress: bool = True) -> dict:
     """Train ``encoder.spatial`` and ``encoder.text`` in place (policy.ground_steps steps); returns the metrics."""
@@ -142,8 +187,10 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
     from himem.train.loop import Trainer
 
     p = cfg.policy
-    model = GroundingModel(encoder, len(cfg.memory.position_dims))
-    ds = GroundingFrames(store, train_eps, cfg.data.cameras, cfg.data.image_size, cfg.memory, p.ground_frames)
+    w_col = getattr(p, "ground_colour_weight", 0.0)
+    model = GroundingModel(encoder, len(cfg.memory.position_dims), colour_weight=w_col)
+    col = dict(colour_of=encoder.spatial, colour_camera=p.ground_colour_camera) if w_col > 0 else {}
+    ds = GroundingFrames(store, train_eps, cfg.data.cameras, cfg.data.image_size, cfg.memory, p.ground_frames, **col)
     tcfg = dataclasses.replace(cfg.train2, steps=p.ground_steps, batch_size=min(p.ground_batch, len(ds)), lr=p.ground_lr,
                                warmup_steps=min(cfg.train2.warmup_steps, p.ground_steps // 10), group_by_length=0,
                                save_every=min(cfg.train2.save_every, p.ground_steps))
@@ -154,11 +201,15 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
     state, _, _ = load_checkpoint(ck)  # the final weights (also when fit found the run already finished)
     model.to("cpu").load_state_dict(state)  # the LatentPolicy's own Trainer moves the encoder to its device
     metrics = {"frames": len(ds), "train/within_3cm": within(model, ds)[0]}
+    if w_col > 0:
+        metrics["train/colour_acc"] = colour_accuracy(model, ds)
     if val_eps:
         try:
             vds = GroundingFrames(store, val_eps, cfg.data.cameras, cfg.data.image_size, cfg.memory, p.ground_frames,
-                                  (ds.mean.numpy(), ds.std.numpy()))
+                                  (ds.mean.numpy(), ds.std.numpy()), **col)
             metrics["val/within_3cm"], metrics["val/median"] = within(model, vds)
+            if w_col > 0:
+                metrics["val/colour_acc"] = colour_accuracy(model, vds)
         except DataError:
             pass  # no validation episode has an event
     return metrics
