@@ -103,7 +103,8 @@ def test_colour_target_is_what_the_wrist_camera_sees_at_the_grasp_and_the_chaine
 
     torch.manual_seed(0)
     cfg = _cfg(store, "policy.spatial_queries=2", "policy.spatial_chain=true", "policy.ground_colour_weight=1",
-               "policy.ground_steps=150", "policy.ground_batch=32", "policy.ground_lr=1e-2", "policy.ground_frames=1")
+               "policy.ground_steps=150", "policy.ground_batch=32", "policy.ground_lr=1e-2", "policy.ground_frames=1",
+               "policy.ground_freeze=true")
     train, val = list(range(20)), list(range(20, 24))
     enc = ObservationEncoder(cfg.policy, 2, 5, 16)
     init_palette_from_store(enc, store, cfg.data.cameras, 16, train)
@@ -113,8 +114,14 @@ def test_colour_target_is_what_the_wrist_camera_sees_at_the_grasp_and_the_chaine
     assert ds.colour.tolist() == [entry[c] for c in named]  # the grasped block's palette entry, not the table's
     assert "colour" in ds[0] and len(set(entry.values())) == 3
     before = colour_accuracy(GroundingModel(enc, 3, colour_weight=1.0), ds)
+    frozen = enc.grounding_parameters()
+    assert frozen and not any(p.requires_grad for p in frozen)  # ground_freeze: fixed from construction on ...
+    w0 = enc.spatial.query.weight.detach().clone()
     m = ground(cfg, tmp_path / "run", enc, store, train, val, progress=False)
     assert m["train/colour_acc"] >= 0.9 and before < 0.7, (before, m)
+    assert not torch.equal(enc.spatial.query.weight, w0)  # ... but trained by the warmup itself ...
+    assert not any(p.requires_grad for p in frozen)  # ... and fixed again after it (Stage II / III leave them alone)
+    assert all(p.requires_grad for p in enc.spatial.out.parameters()) and all(p.requires_grad for p in enc.fuse.parameters())
     assert "val/colour_acc" in m
     with pytest.raises(DataError, match="ground_colour_camera"):
         GroundingFrames(store, train, cfg.data.cameras, 16, cfg.memory, frames=1, colour_of=enc.spatial, colour_camera="left")
@@ -126,3 +133,5 @@ def test_ground_steps_needs_the_pixel_query():
     with pytest.raises(ConfigError, match="policy.ground_colour_weight"):
         apply_overrides(get_preset("tiny"), ["policy.spatial_source=pixels", "policy.spatial_queries=1", "policy.spatial_palette=4",
                                              "policy.ground_colour_weight=1"])  # no warmup to train it in
+    with pytest.raises(ConfigError, match="policy.ground_freeze"):
+        apply_overrides(get_preset("tiny"), ["policy.spatial_source=pixels", "policy.spatial_queries=1", "policy.ground_freeze=true"])

@@ -35,6 +35,9 @@ class PolicyConfig:
     #                                    query 0's attended palette distribution (cross-entropy); the colour is the most common
     #                                    palette entry in the centre (S/4 x S/4) of ground_colour_camera's frame at the grasp; 0 = off
     ground_colour_camera: str = "wrist"  # grounding warmup: the camera that sees the grasped object at its centre (a wrist camera)
+    ground_freeze: bool = False  # keep what the warmup learned: the text encoder and the pixel query's attention (palette logits,
+    #                              position bias, temperature, chain) get no gradient in Stage II and III (after the warmup, oap's
+    #                              colour query fell from 0.88 to 0.44 correct over Stage II + III without this)
     planner: Literal["small", "qwen"] = "small"  # planner backbone: small transformer (CPU) or Qwen3-VL (extra `qwen`)
     planner_layers: int = 2  # small planner: transformer layers over the per-step tokens
     planner_heads: int = 4  # small planner: attention heads (must divide hidden_dim)
@@ -82,6 +85,8 @@ class PolicyConfig:
               f"the colour target trains pixel query 0's palette distribution in the grounding warmup: it needs policy.ground_steps >= 1 "
               f"and policy.spatial_palette >= 1 (got ground_steps={self.ground_steps}, spatial_palette={self.spatial_palette}); "
               "or set ground_colour_weight=0")
+        check(not self.ground_freeze or self.ground_steps > 0, f"{w}.ground_freeze",
+              f"freezes what the grounding warmup trained: it needs policy.ground_steps >= 1 (got {self.ground_steps}); or set ground_freeze=false")
         check(self.ground_frames >= 0, f"{w}.ground_frames", f"expected >= 0 (0 = every frame before the first event), got {self.ground_frames}")
         check(self.ground_batch >= 1, f"{w}.ground_batch", f"expected >= 1, got {self.ground_batch}")
         check(self.ground_lr > 0, f"{w}.ground_lr", f"expected > 0, got {self.ground_lr}")

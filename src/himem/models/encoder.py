@@ -251,6 +251,26 @@ class ObservationEncoder(nn.Module):
         elif policy_cfg.spatial_queries > 0:
             self.spatial = SpatialQuery(self.vision.stage_channels(self.spatial_stage), d, policy_cfg.spatial_queries)
         self.fuse = nn.Sequential(nn.Linear(self.num_tokens * d, d), nn.SiLU(), nn.Linear(d, d), nn.LayerNorm(d))
+        # policy.ground_freeze: the grounding warmup's parameters stay as it left them (stages/grounding.py unfreezes them
+        # for the warmup itself); set at construction, so Stage III's copy of the encoder is frozen the same way
+        self.grounding_frozen = bool(getattr(policy_cfg, "ground_freeze", False))
+        if self.grounding_frozen:
+            for prm in self.grounding_parameters():
+                prm.requires_grad_(False)
+
+    def grounding_parameters(self) -> list[nn.Parameter]:
+        """What policy.ground_freeze keeps fixed: the text encoder and the pixel query's attention (not its readout MLP)."""
+        if not isinstance(self.spatial, PixelQuery):
+            raise ConfigError("policy.ground_freeze freezes the pixel query: set policy.spatial_source=pixels (or both)")
+        sp = self.spatial
+        own = [sp.query, sp.pos, sp.log_scale, sp.chain_beta, getattr(sp, "chain_inhibit", None), getattr(sp, "key", None)]
+        params = list(self.text.parameters())
+        for m in own:
+            if isinstance(m, nn.Parameter):
+                params.append(m)
+            elif isinstance(m, nn.Module):
+                params += list(m.parameters())
+        return params
 
     @property
     def num_tokens(self) -> int:

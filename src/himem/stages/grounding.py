@@ -195,9 +195,16 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
                                warmup_steps=min(cfg.train2.warmup_steps, p.ground_steps // 10), group_by_length=0,
                                save_every=min(cfg.train2.save_every, p.ground_steps))
     out = Path(run) / "stage2" / GROUND_DIR
-    trainer = Trainer(model, ds, tcfg, out, {**to_dict(cfg), "_stage2": {"part": "ground", "frames": len(ds)}},
-                      seed=cfg.seed, progress=progress, desc="stage2/ground")
-    ck = trainer.fit(resume=resume)
+    params = encoder.grounding_parameters()
+    for prm in params:  # policy.ground_freeze keeps them fixed after the warmup, not in it
+        prm.requires_grad_(True)
+    try:
+        trainer = Trainer(model, ds, tcfg, out, {**to_dict(cfg), "_stage2": {"part": "ground", "frames": len(ds)}},
+                          seed=cfg.seed, progress=progress, desc="stage2/ground")
+        ck = trainer.fit(resume=resume)
+    finally:
+        for prm in params:
+            prm.requires_grad_(not encoder.grounding_frozen)
     state, _, _ = load_checkpoint(ck)  # the final weights (also when fit found the run already finished)
     model.to("cpu").load_state_dict(state)  # the LatentPolicy's own Trainer moves the encoder to its device
     metrics = {"frames": len(ds), "train/within_3cm": within(model, ds)[0]}
