@@ -117,12 +117,16 @@ class PolicyConfig:
 
 PRESETS = {
     "tiny": PolicyConfig(hidden_dim=32, image_widths=[8, 16], spatial_queries=1, planner_layers=1, planner_heads=2, executor_hidden=32, executor_layers=1),
-    # cpu: 2 spatial queries over the stage-3 map (4 x 4 at 32 px): where the named object is (models/encoder.py). The
-    # pixel query with the chromaticity palette, 4 queries and the grounding warmup (policy.spatial_source=pixels
-    # policy.spatial_queries=4 policy.spatial_palette=16 policy.ground_steps=1000) solves pick_place from a fresh clone
-    # (90% / 87% with / without memory, run F) but loses the memory tasks (mean M(1) 30% / 28%) and takes 32 min
-    # (docs/stage3.md "Seventh session"), so it is an option, not the default
-    "cpu": PolicyConfig(hidden_dim=128, image_widths=[32, 64, 64, 64], spatial_queries=2, planner_layers=2, planner_heads=4, executor_hidden=256),
+    # cpu: 4 colour-keyed pixel queries (16-colour palette), chained colour-then-place, grounded before Stage II on
+    # single frames (1000 warmup steps with the grasped colour as a second target) and kept fixed afterwards. Against
+    # the earlier default (2 queries over the stage-3 map, no warmup), with the same data and budget (x9 vs run E,
+    # docs/stage3.md "Eighth session"): observe_and_pick_up 70% vs 37% (cue swap 75% vs 23%), pick_place 63% vs 43%,
+    # put_back_block 43% vs 70%. The earlier default is `policy.spatial_source=stage policy.spatial_queries=2
+    # policy.spatial_palette=0 policy.ground_steps=0 policy.spatial_chain=false policy.ground_colour_weight=0
+    # policy.ground_freeze=false`.
+    "cpu": PolicyConfig(hidden_dim=128, image_widths=[32, 64, 64, 64], spatial_queries=4, spatial_source="pixels", spatial_palette=16,
+                        spatial_chain=True, ground_steps=1000, ground_colour_weight=1.0, ground_freeze=True,
+                        planner_layers=2, planner_heads=4, executor_hidden=256),
     # paper: qwen_path must be set on the command line (policy.qwen_path=DIR); __post_init__ runs on the preset, so the
     # preset keeps a placeholder that names what belongs there.
     "paper": PolicyConfig(hidden_dim=512, image_widths=[64, 128, 256, 256], planner="qwen", qwen_path="models/Qwen3-VL-4B-Instruct",
