@@ -83,6 +83,13 @@ class PixelQuery(nn.Module):
     frames before Stage II (stages/grounding.py), the RGB palette's warmup converged in some runs only (pick_place
     held-out 25-74% over 3 seeds); with the chromaticity key and 4 queries it reached 74-100% over 4 seeds
     (docs/stage3.md "Seventh session").
+
+    ``chain=True`` (palette only): *colour, then place*. Query 0 attends as above; its attended palette distribution
+    c (N, K) adds beta_q log c to the palette logits of queries 1.., and where query 0 looked hardest (its attention over
+    its maximum) is subtracted, times gamma_q, from their position logits. "The block that looks like the one on the
+    pedestal" is then two one-hop queries. ``return_colour=True`` also returns c (query 0's, with or without the chain):
+    the grounding warmup's colour target trains it (docs/stage3.md "Eighth session": observe_and_pick_up held-out within
+    3 cm 0.50 after the warmup, 0.09-0.27 without the chain).
     """
 
     def __init__(self, dim: int, queries: int, cameras: int, image_size: int, key_dim: int = 16, palette: int = 0,

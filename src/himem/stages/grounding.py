@@ -75,7 +75,7 @@ class GroundingFrames(Dataset):
                 f = frames_to_tensor(np.asarray(g.images[colour_camera]), image_size)[0]  # (3, S, S)
                 a, b = image_size * 3 // 8, image_size * 5 // 8
                 near = colour_of.nearest(f[:, a:b, a:b].reshape(1, 3, -1))[0]  # (S/4 * S/4,)
-                c = int(torch.bincount(near, minlength=colour_of.palette_size).argmax())
+                entry = int(torch.bincount(near, minlength=colour_of.palette_size).argmax())
             s0 = min(s0, frames) if frames > 0 else s0
             e = store.read_window(i, 0, s0, cameras=cameras)  # only the frames used (first_event_frames read no images)
             v = torch.stack([frames_to_tensor(np.asarray(e.images[c]), image_size) for c in cameras], 1)  # (s0, V, 3, S, S)
@@ -83,7 +83,7 @@ class GroundingFrames(Dataset):
             instr += [e.instruction] * s0
             tgt.append(np.repeat(pos[None], s0, 0))
             if colour_of is not None:
-                col += [c] * s0
+                col += [entry] * s0
         self.images = torch.cat(imgs)  # (N, V, 3, S, S) uint8
         self.instructions = instr
         self.colour = torch.tensor(col, dtype=torch.long) if colour_of is not None else None  # (N,) palette entries
