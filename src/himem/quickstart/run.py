@@ -29,7 +29,8 @@ DEFAULT_TASKS = ("observe_and_pick_up", "put_back_block", "press_button", "pick_
 VARIANTS = ("himem", "no_memory", "no_stage2", "dense_history")
 DEFAULT_VARIANTS = ("himem", "no_memory")
 
-# The quickstart's compute budget per preset (30 min on 2 CPU cores for the default run), applied before the user's
+# The quickstart's compute budget per preset (aimed at 30 min on 2 CPU cores; with the chained pixel encoder the
+# default run took 35.2 min, and a budget cut to 30 min lost the grounding: docs/stage3.md "Eighth session"), applied before the user's
 # overrides (which win). Measured with denormals flushed (see Pipeline.__init__), 2 cores, 200 noisy demonstrations
 # per task: Stage I ~17 it/s (B=32), Stage II pretraining ~6 it/s (B=32), Stage III ~3.3 it/s teacher-forced and
 # ~2.4 it/s after warmup (himem; no_memory ~3.7 it/s), B=8 whole episodes in length-grouped, trimmed batches.
