@@ -189,7 +189,7 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
     p = cfg.policy
     w_col = getattr(p, "ground_colour_weight", 0.0)
     model = GroundingModel(encoder, len(cfg.memory.position_dims), colour_weight=w_col)
-    col = dict(colour_of=encoder.spatial, colour_camera=p.ground_colour_camera) if w_col > 0 else {}
+    col = {"colour_of": encoder.spatial, "colour_camera": p.ground_colour_camera} if w_col > 0 else {}
     ds = GroundingFrames(store, train_eps, cfg.data.cameras, cfg.data.image_size, cfg.memory, p.ground_frames, **col)
     tcfg = dataclasses.replace(cfg.train2, steps=p.ground_steps, batch_size=min(p.ground_batch, len(ds)), lr=p.ground_lr,
                                warmup_steps=min(cfg.train2.warmup_steps, p.ground_steps // 10), group_by_length=0,
