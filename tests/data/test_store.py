@@ -100,7 +100,18 @@ def test_truncated_and_corrupt_episode_errors(tmp_path):
 
 
 def _slow_writer(root):
-    """Append a big episode; the parent kills this process mid-write."""
+    """Append a big episode; the parent kills this process mid-write. Every array of the episode waits a second before it
+    is written (inside the temporary directory), so the parent sees the write in progress however fast the disk is:
+    without the wait, the whole append could fall between two of the parent's polls (seen once in CI)."""
+    import himem.data.store as store_mod
+
+    codec = store_mod._codec
+
+    def slow_codec():
+        time.sleep(1.0)
+        return codec()
+
+    store_mod._codec = slow_codec
     s = EpisodeStore(root)
     ep = make_episode(T=4000, size=16, seed=3)
     s.append(ep)
