@@ -136,10 +136,9 @@ class PixelQuery(nn.Module):
 
             if self.chain_beta is None:
                 att = attend(ql, pos)  # (N, Q, h*w)
-                colour = None
             else:  # query 0 finds a colour; the others look for it (and for what the instruction says)
                 att0 = attend(ql[:, :1], pos[:, :1])  # (N, 1, h*w)
-                colour = att0.new_zeros(N, self.palette_size).scatter_add_(1, near, att0[:, 0])  # (N, K) attended palette dist.
+                colour = self._palette_share(att0[:, 0], near)  # (N, K)
                 rest = ql[:, 1:] + self.chain_beta[:, None] * colour.add(1e-3).log()[:, None]  # (N, Q-1, K)
                 seen = att0 / att0.amax(-1, keepdim=True)  # (N, 1, h*w), 1 where query 0 looked hardest
                 att = torch.cat([att0, attend(rest, pos[:, 1:] - self.chain_inhibit[:, None] * seen)], 1)  # (N, Q, h*w)
@@ -151,7 +150,6 @@ class PixelQuery(nn.Module):
             logit = torch.einsum("nqc,ncp->nqp", q_rgb, pix) + (q @ self.key.bias)[..., None]  # (N, Q, h*w)
             logit = logit * self.log_scale.exp() + self.pos.repeat(N // self.cameras, 1, 1)
             att = logit.softmax(-1)  # (N, Q, h*w)
-            near = None
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=images.device), torch.linspace(-1, 1, w, device=images.device),
                                 indexing="ij")
         grid = torch.stack([xs.flatten(), ys.flatten()], -1).to(images.dtype)  # (h*w, 2)
@@ -161,10 +159,13 @@ class PixelQuery(nn.Module):
         if return_colour:  # query 0's attended palette distribution (N, K): the grounding warmup's colour target
             if not self.palette_size:
                 raise ConfigError("PixelQuery: return_colour needs a palette (policy.spatial_palette >= 1)")
-            if colour is None:
-                colour = att.new_zeros(N, self.palette_size).scatter_add_(1, near, att[:, 0])
+            colour = self._palette_share(att[:, 0], near)  # (N, K)
             return (tok, att, colour) if return_attention else (tok, colour)
         return (tok, att) if return_attention else tok
+
+    def _palette_share(self, att: Tensor, near: Tensor) -> Tensor:
+        """att (N, P) one query's attention, near (N, P) palette entries -> (N, K): its attention mass per palette colour."""
+        return att.new_zeros(att.shape[0], self.palette_size).scatter_add_(1, near, att)
 
     @torch.no_grad()
     def init_palette(self, frames: Tensor, iters: int = 30, levels: int = 15, seed: int = 0) -> Tensor:
@@ -270,7 +271,7 @@ class ObservationEncoder(nn.Module):
         if not isinstance(self.spatial, PixelQuery):
             raise ConfigError("policy.ground_freeze freezes the pixel query: set policy.spatial_source=pixels (or both)")
         sp = self.spatial
-        own = [sp.query, sp.pos, sp.log_scale, sp.chain_beta, getattr(sp, "chain_inhibit", None), getattr(sp, "key", None)]
+        own = [sp.query, sp.pos, sp.log_scale, sp.chain_beta, sp.chain_inhibit, getattr(sp, "key", None)]  # key: linear only
         params = list(self.text.parameters())
         for m in own:
             if isinstance(m, nn.Parameter):
