@@ -27,5 +27,7 @@ def test_overrides_are_typed_and_validated():
         apply_overrides(cfg, ["train1.steps=ten"])
     with pytest.raises(ConfigError, match=r"data.image_size: expected 16..1024"):
         apply_overrides(cfg, ["data.image_size=4"])
+    with pytest.raises(ConfigError, match=r"memory.freeze_conv_stages: expected >= 0"):
+        apply_overrides(cfg, ["memory.freeze_conv_stages=-1"])
     with pytest.raises(ConfigError, match=r"unknown field 'bogus'"):
         from_dict(HiMemConfig, {"bogus": 1})

@@ -191,3 +191,36 @@ class _Clip:
     def read(self, ep, start, stop):
         T = self.store.info(ep).length
         return self.src.read(ep, start, min(stop, T - 1))
+
+
+def test_freeze_conv_stages_keeps_the_first_stages_and_trains_the_rest(tmp_path):
+    """memory.freeze_conv_stages=1: stage 0 of the ConvEncoder keeps its Stage II weights (and gets no gradient),
+    stage 1, the projection and the heads still train; too many stages is a named config error."""
+    from himem.data.store import EpisodeStore
+    from himem.errors import ConfigError
+    from himem.train.checkpoint import load_checkpoint, save_safetensors
+
+    cfg, sources = setup(tmp_path)
+    cfg.memory = dataclasses.replace(cfg.memory, freeze_conv_stages=1)
+    store = EpisodeStore(cfg.data.store)
+    torch.manual_seed(0)
+    model = stage3.build_model(cfg, store)
+    frozen = {n for n, p in model.named_parameters() if not p.requires_grad}
+    assert frozen and all(n.startswith("encoder.vision.stages.0.") for n in frozen)
+    assert all(p.requires_grad for n, p in model.named_parameters() if n.startswith("encoder.vision.stages.1."))
+    run = tmp_path / "run"
+    s2 = {k: v for k, v in model.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
+    save_safetensors(run / "stage2" / "model.safetensors", s2)
+    (run / "stage2" / "config.json").write_text("{}")
+    ck = stage3.train(cfg, run, progress=False, sources=sources)
+    state, config, _ = load_checkpoint(ck)
+    assert config["memory"]["freeze_conv_stages"] == 1
+    for k in s2:
+        if k.startswith("encoder.vision.stages.0."):
+            assert torch.equal(state[k], s2[k]), k
+    changed = [k for k in s2 if k.startswith("encoder.vision.stages.1.") and not torch.equal(state[k], s2[k])]
+    assert changed, "the unfrozen conv stage did not train"
+    bad = dataclasses.replace(cfg.memory, freeze_conv_stages=len(cfg.policy.image_widths) + 1)
+    cfg.memory = bad
+    with pytest.raises(ConfigError, match="memory.freeze_conv_stages"):
+        stage3.build_model(cfg, store)

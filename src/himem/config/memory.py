@@ -64,8 +64,12 @@ class MemoryConfig:
     freeze_encoder: bool = False  # keep the (Stage II) encoder E_theta frozen in Stage III; the paper fine-tunes it
     cache_features: bool = True  # with freeze_encoder and the small planner: encode every frame once before training
     #                              and train on the cached x_t (and tokens), without loading images (10-50x cheaper steps)
+    freeze_conv_stages: int = 0  # Stage III keeps the first this many stride-2 stages of the encoder's ConvEncoder at their
+    #                              Stage II weights (no gradient, so no backward through them); the later stages, the
+    #                              projection and the rest of E_theta still fine-tune. 0 = fine-tune all (the paper)
 
     def __post_init__(self):
+        check(self.freeze_conv_stages >= 0, "memory.freeze_conv_stages", f"expected >= 0 (0 = fine-tune every stage), got {self.freeze_conv_stages}")
         check(self.token_dim >= 1, "memory.token_dim", f"expected >= 1, got {self.token_dim}")
         check(self.max_tokens >= 1, "memory.max_tokens", f"N_max must be >= 1, got {self.max_tokens}")
         check(self.heads >= 1, "memory.heads", f"expected >= 1, got {self.heads}")

@@ -45,7 +45,7 @@ from torch import Tensor, nn
 
 from himem import constants as C
 from himem.data.sampler import chunk_targets
-from himem.errors import DataError
+from himem.errors import ConfigError, DataError
 from himem.models.action_decoder import ActionDecoder, ActionOutput, masked_mean
 from himem.models.memory import GatedMemory, MemorySpatialRead, MemoryState, gate_loss, masked_mean_pool
 from himem.models.subgoal import SubgoalHead, batch_targets, check_dims
@@ -143,6 +143,12 @@ class HiMemWAM(nn.Module):
         self.register_buffer("model_spec", spec.as_tensor())  # persisted: rebuild without the store
         if cfg.memory.freeze_encoder:
             self.encoder.requires_grad_(False)  # the Trainer optimizes only parameters that require grad
+        elif cfg.memory.freeze_conv_stages:
+            vision = getattr(self.encoder, "vision", None)
+            if not hasattr(vision, "freeze_stages"):
+                raise ConfigError(f"memory.freeze_conv_stages={cfg.memory.freeze_conv_stages} freezes stages of the encoder's "
+                                  f"ConvEncoder, but {type(self.encoder).__name__} has none (encoder.vision); set it to 0")
+            vision.freeze_stages(cfg.memory.freeze_conv_stages, "memory.freeze_conv_stages")
         self._step = 0  # optimizer step (Trainer.on_step); < teacher_warmup_steps = teacher-forced memory
 
     # ---- training-step hook -----------------------------------------------------------------------------------

@@ -79,6 +79,15 @@ class ConvEncoder(nn.Module):
         """(N, in_ch, S, S) -> (N, widths[-1], S / 2^L, S / 2^L)."""
         return self.stages(self._check(x))
 
+    def freeze_stages(self, n: int, field: str = "freeze_stages") -> None:
+        """The first ``n`` stages get no gradient: autograd records nothing below the first trainable stage (the
+        input needs no grad), so their backward pass is skipped, not just their update."""
+        if not 0 <= n <= len(self.stages):
+            raise ConfigError(f"{field}: expected 0..{len(self.stages)} (the encoder has {len(self.stages)} stages, "
+                              f"policy.image_widths), got {n}")
+        for st in self.stages[:n]:
+            st.requires_grad_(False)
+
     def stage_channels(self, stage: int) -> int:
         """Channels of the map after stage ``stage`` (Python index into ``widths``)."""
         return self.stages[stage].down[0].out_channels
