@@ -209,6 +209,8 @@ def test_freeze_conv_stages_keeps_the_first_stages_and_trains_the_rest(tmp_path)
     assert frozen and all(n.startswith("encoder.vision.stages.0.") for n in frozen)
     assert all(p.requires_grad for n, p in model.named_parameters() if n.startswith("encoder.vision.stages.1."))
     run = tmp_path / "run"
+    with pytest.raises(DataError, match="freeze_conv_stages=1 keeps Stage II weights"):  # random stages are not kept
+        stage3.train(cfg, run, progress=False, sources=sources)
     s2 = {k: v for k, v in model.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
     save_safetensors(run / "stage2" / "model.safetensors", s2)
     (run / "stage2" / "config.json").write_text("{}")
@@ -224,3 +226,51 @@ def test_freeze_conv_stages_keeps_the_first_stages_and_trains_the_rest(tmp_path)
     cfg.memory = bad
     with pytest.raises(ConfigError, match="memory.freeze_conv_stages"):
         stage3.build_model(cfg, store)
+
+
+def test_conv_stem_cache_matches_the_live_encoder_and_is_used_by_train(tmp_path):
+    """With memory.freeze_conv_stages, the frozen stages run once per frame before training (stage3.StemSource, float16);
+    a pass on the cached stem agrees with the pass on the frames, and stage3.train trains on it."""
+    from torch.utils.data import default_collate
+
+    from himem.data.normalize import load_or_compute_stats
+    from himem.data.store import EpisodeStore
+    from himem.models.himem_wam import OBS_CONV_STEM
+    from himem.train.checkpoint import load_checkpoint, save_safetensors
+
+    cfg, sources = setup(tmp_path)
+    cfg.memory = dataclasses.replace(cfg.memory, freeze_conv_stages=1)
+    assert not stage3.use_stem_cache(cfg)  # the tiny preset's spatial query reads stage 0's map, which would be frozen
+    cfg.policy = dataclasses.replace(cfg.policy, spatial_stage=-1)
+    assert stage3.use_stem_cache(cfg)
+    store = EpisodeStore(cfg.data.store)
+    stats = load_or_compute_stats(store)
+    torch.manual_seed(0)
+    model = stage3.build_model(cfg, store).eval()
+    stem = stage3.StemSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, 1, store.episode_indices())
+    T, V = store.info(0).length, len(cfg.data.cameras)
+    assert stem.rows[0].shape == (T, V, cfg.policy.image_widths[0], 16, 16) and stem.rows[0].dtype == np.float16
+    ds_img = stage3.build_dataset(cfg, store, stats, store.episode_indices(), sources)
+    ds_stem = stage3.build_dataset(cfg, store, stats, store.episode_indices(), {**sources, **stem.sources()})
+    idx = [0, 5, 25]
+    b_img, b_stem = default_collate([ds_img[i] for i in idx]), default_collate([ds_stem[i] for i in idx])
+    assert OBS_CONV_STEM in b_stem
+    with torch.no_grad():
+        p1, _, _ = model.run_parallel(b_img, teacher=True)
+        p2, _, _ = model.run_parallel(b_stem, teacher=True)
+    torch.testing.assert_close(p2.act.actions, p1.act.actions, atol=2e-3, rtol=2e-3)
+    assert not torch.equal(p2.act.actions, model.run_parallel(b_stem | {OBS_CONV_STEM: b_stem[OBS_CONV_STEM] * 0},
+                                                              teacher=True)[0].act.actions)  # the stem is what is read
+    # a stem of the wrong depth is a named error, not a shape mismatch inside a conv
+    cfg2 = dataclasses.replace(cfg, memory=dataclasses.replace(cfg.memory, freeze_conv_stages=2))
+    with pytest.raises(DataError, match="freeze_conv_stages"):
+        stage3.build_model(cfg2, store).run_parallel(b_stem, teacher=True)
+    run = tmp_path / "run"
+    s2 = {k: v for k, v in model.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
+    save_safetensors(run / "stage2" / "model.safetensors", s2)
+    (run / "stage2" / "config.json").write_text("{}")
+    ck = stage3.train(cfg, run, progress=False, stop_at=1, sources=sources)
+    ck = stage3.train(cfg, run, resume=True, progress=False, sources=sources)
+    state, config, _ = load_checkpoint(ck)
+    assert config["_stage3"]["stem_cache"] is True and ck.name == "step_000002"
+    assert all(torch.equal(state[k], s2[k]) for k in s2 if k.startswith("encoder.vision.stages.0."))

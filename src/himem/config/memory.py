@@ -106,7 +106,8 @@ _tiny = MemoryConfig(token_dim=16, max_tokens=4, heads=2, attn_dim=16, gate_hidd
                      fixed_point_iters=8, decoder_hidden=32, decoder_layers=1, gmm_components=2)
 PRESETS = {
     "tiny": _tiny,
-    # cpu: the encoder is fine-tuned as in the paper (memory tasks need L_act to shape what the tokens store). A step
+    # cpu: the encoder is fine-tuned as in the paper (memory tasks need L_act to shape what the tokens store), all but its
+    # first two conv stages (freeze_conv_stages, below). With every stage fine-tuned, a step
     # costs ~0.6 s at 32 px (B=16, whole 27-step episodes) but ~10 s at 64 px with 55-step windows on 2 cores;
     # memory.freeze_encoder=true (frozen, cached Stage II encoder) brings that to ~0.25-0.8 s.
     # max_tokens=16: the cpu skills preset writes ~1 token per 4.4 steps, so 16 slots keep the raw tokens of a
@@ -115,8 +116,13 @@ PRESETS = {
     # chunk_discount=0.2: the executed first actions dominate L_act (noisy demonstrations; docs/stage3.md)
     # subgoal_events=2: x~ predicts where the next two grasps/releases happen (our addition; put_back_block 70% with it
     # against 10-17% without, the memory-less ablation 23%: docs/stage3.md "Subgoal targets")
+    # freeze_conv_stages=2: the first two conv stages (80% of the encoder's multiply-adds at 32 px) keep their Stage II
+    # weights and run once per frame before training (stage3.StemSource); Stage III steps cost ~0.25 s teacher-forced and
+    # ~0.5 s after, against ~0.7 and ~0.9 s, and the same data and budget gave oap 70 / pbb 57 / press 10 / pp 90 (x11)
+    # against 67 / 50 / 13 / 93 with every stage fine-tuned (run G; docs/stage3.md "Ninth session")
     "cpu": MemoryConfig(token_dim=64, max_tokens=16, heads=2, attn_dim=64, gate_hidden=64, teacher_warmup_steps=500,
-                        fixed_point_iters=4, decoder_hidden=128, decoder_layers=2, chunk_discount=0.2, subgoal_events=2),
+                        fixed_point_iters=4, decoder_hidden=128, decoder_layers=2, chunk_discount=0.2, subgoal_events=2,
+                        freeze_conv_stages=2),
     "paper": MemoryConfig(token_dim=256, max_tokens=16, heads=8, attn_dim=256, gate_hidden=256, teacher_warmup_steps=5000,
                           decoder_hidden=512, decoder_layers=2),
 }

@@ -286,12 +286,13 @@ class ObservationEncoder(nn.Module):
         return (1 + readouts) * self.cameras + 2
 
     def forward(self, images: Tensor, proprio: Tensor, instructions: list[str], return_tokens: bool = False,
-                mask: Tensor | None = None):
+                mask: Tensor | None = None, stem: Tensor | None = None):
         """images (B, T, V, 3, H, W) in [0, 1], proprio (B, T, P), instructions len B -> x (B, T, D) [, tokens (B, T, N, D)]."""
-        out = self.encode(images, proprio, instructions, mask=mask)
+        out = self.encode(images, proprio, instructions, mask=mask, stem=stem)
         return (out.x, out.tokens) if return_tokens else out.x
 
-    def encode(self, images: Tensor, proprio: Tensor, instructions: list[str], mask: Tensor | None = None) -> EncoderOutput:
+    def encode(self, images: Tensor, proprio: Tensor, instructions: list[str], mask: Tensor | None = None,
+               stem: Tensor | None = None) -> EncoderOutput:
         """Everything the encoder computes: x (B, T, D), tokens (B, T, N, D), the spatial-stage map (B, T, V, C, h, w).
 
         ``mask`` (B, T) bool, optional: the steps that lie inside the episode. The frames of the other (padded) steps
@@ -299,6 +300,10 @@ class ObservationEncoder(nn.Module):
         so the outputs at the masked-in steps are exactly those of the unmasked call (tested). Whole-episode batches
         are padded to their longest episode, so this saves the padded share of the conv work (~15% in the cpu
         quickstart's Stage III).
+
+        ``stem`` (B, T, V, C, h, w), optional: the ConvEncoder's map after its first n stages (``vision.stem(frames, n)``,
+        cached while those stages are frozen: memory.freeze_conv_stages); the conv then runs from stage n on. The
+        frames are still read by the pixel query.
         """
         if images.ndim != 6 or images.shape[2] != self.cameras:
             raise DataError(f"ObservationEncoder: images must be (B, T, V={self.cameras}, 3, H, W), got {tuple(images.shape)}; "
@@ -322,11 +327,18 @@ class ObservationEncoder(nn.Module):
         def scatter(t: Tensor) -> Tensor:  # (n, ...) -> (B*T*V, ...), zeros at the frames not encoded
             return t if keep is None else t.new_zeros((B * T * self.cameras, *t.shape[1:])).index_copy(0, keep, t)
 
+        start, conv_in = 0, frames  # what the ConvEncoder starts from: the frames, or a given stem map
+        if stem is not None:
+            if stem.ndim != 6 or stem.shape[:3] != (B, T, self.cameras):
+                raise DataError(f"ObservationEncoder: stem must be (B={B}, T={T}, V={self.cameras}, C, h, w), got {tuple(stem.shape)}")
+            start = self.vision.stem_stages(stem.shape[3:])
+            conv_in = stem.flatten(0, 2).float()
+            conv_in = conv_in if keep is None else conv_in[keep]  # (n, C, h, w)
         if self.spatial_source == "pixels":  # the spatial map is the frame itself
             fmap = frames
-            v = self.vision(fmap)  # (n, D)
+            v = self.vision.forward_from(conv_in, start)  # (n, D)
         else:
-            v, fmap = self.vision.forward_with_map(frames, self.spatial_stage)  # (n, D), (n, C, h, w)
+            v, fmap = self.vision.forward_with_map(conv_in, self.spatial_stage, start=start)  # (n, D), (n, C, h, w)
         parts = []
         if self.spatial is not None:
             cond = lang[:, None].expand(B, T * self.cameras, self.dim).reshape(-1, self.dim)  # (B*T*V, D)

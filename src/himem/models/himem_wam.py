@@ -52,6 +52,7 @@ from himem.models.subgoal import SubgoalHead, batch_targets, check_dims
 
 OBS_FEATURES = "observation.features"  # (B, T, D) cached encoder output x_t (frozen encoder; see stage3.FeatureSource)
 OBS_FEATURE_TOKENS = "observation.feature_tokens"  # (B, T, N, D) cached encoder tokens (planner_obs_tokens)
+OBS_CONV_STEM = "observation.conv_stem"  # (B, T, V, C, h, w) cached map after the frozen conv stages (memory.freeze_conv_stages)
 OBS_SPATIAL_MAP = "observation.spatial_map"  # (B, T, V, C, h, w) encoder feature map read by memory.spatial_read
 
 
@@ -83,7 +84,7 @@ class PassOutput:
     z_h: Tensor  # (B, W, D_h)
     b_logit: Tensor  # (B, W) boundary head (pre-sigmoid)
     z_l: Tensor  # (B, W, K, D_l) predicted latent chunks
-    act: ActionOutput  # actions (B, W, K, A)
+    act: ActionOutput | None  # actions (B, W, K, A); None from a pass that only resolves the writes (run_parallel)
     write_logit: Tensor  # (B, W) write gate (pre-sigmoid)
     gamma: Tensor  # (B, W, D_m) candidate tokens gamma_t = Gamma(x~, z^h, Pool(Z^l_hat))
     written: Tensor  # (B, W) bool: the write decision that built the bank read by the *next* steps
@@ -167,15 +168,18 @@ class HiMemWAM(nn.Module):
 
     # ---- pieces ------------------------------------------------------------------------------------------------
     def _heads(self, x: Tensor, x_tilde: Tensor, c_m: Tensor, alpha_r: Tensor, obs: dict | None,
-               bank_size: Tensor) -> PassOutput:
-        """Planner, executor, decoder and write gate on memory-adapted states (B, T, D)."""
+               bank_size: Tensor, actions: bool = True) -> PassOutput:
+        """Planner, executor, decoder and write gate on memory-adapted states (B, T, D).
+
+        ``actions=False`` skips the action decoder (``act`` is None): the write flags and tokens do not depend on it.
+        """
         if self.spatial_read is not None:  # x~ = x + alpha^r (W_m c^m + S(map, c^m))
             fmap = _require(obs, OBS_SPATIAL_MAP, "the encoder's spatial map for memory.spatial_read")
             x_tilde = x_tilde + alpha_r.unsqueeze(-1) * self.spatial_read(fmap, c_m)
         plan = self.planner(x_tilde, c_m, obs)
         z_h, b_logit = plan.z_h, plan.b_logit  # (B, T, D_h), (B, T)
         z_l = self.executor(x_tilde, z_h)  # (B, T, K, D_l)
-        act = self.action_decoder(z_l, x_tilde)  # (B, T, K, A)
+        act = self.action_decoder(z_l, x_tilde) if actions else None  # (B, T, K, A)
         if self.memory is not None:
             write_logit = self.memory.write_logit(x_tilde, z_h, torch.sigmoid(b_logit))  # (B, T)
             gamma = self.memory.candidate(x_tilde, z_h, masked_mean_pool(z_l))  # (B, T, D_m)
@@ -186,10 +190,10 @@ class HiMemWAM(nn.Module):
         return PassOutput(x=x, x_tilde=x_tilde, c_m=c_m, alpha_r=alpha_r, z_h=z_h, b_logit=b_logit, z_l=z_l, act=act,
                           write_logit=write_logit, gamma=gamma, written=written, bank_size=bank_size)
 
-    def _pass(self, x: Tensor, obs: dict | None, bank_gamma: Tensor, bank_written: Tensor) -> PassOutput:
+    def _pass(self, x: Tensor, obs: dict | None, bank_gamma: Tensor, bank_written: Tensor, actions: bool = True) -> PassOutput:
         """Parallel pass: the bank at t = bank_gamma at the steps tau < t with bank_written (compressed past N_max)."""
         r = self.memory.read_parallel(x, bank_gamma, bank_written)
-        out = self._heads(x, r.x_tilde, r.c_m, r.alpha_r, obs, r.bank_size)
+        out = self._heads(x, r.x_tilde, r.c_m, r.alpha_r, obs, r.bank_size, actions=actions)
         return out
 
     def _no_memory_pass(self, x: Tensor, obs: dict | None) -> PassOutput:
@@ -225,7 +229,8 @@ class HiMemWAM(nn.Module):
             sub = {"sub": sub_t, "sub_mask": sub_m}
         return sub | {
             "W": W,
-            "obs": {k: batch[k][:, :W] for k in (C.OBS_IMAGES, C.OBS_PROPRIO, OBS_FEATURES, OBS_FEATURE_TOKENS) if k in batch}
+            "obs": {k: batch[k][:, :W] for k in (C.OBS_IMAGES, C.OBS_PROPRIO, OBS_FEATURES, OBS_FEATURE_TOKENS, OBS_CONV_STEM)
+                    if k in batch}
             | {C.OBS_INSTRUCTION: batch[C.OBS_INSTRUCTION]},
             "step": step,
             "act": act, "act_mask": act_mask,
@@ -261,16 +266,24 @@ class HiMemWAM(nn.Module):
 
     def _encode(self, obs: dict, mask: Tensor | None = None) -> Tensor:
         want_tokens = getattr(self.cfg.policy, "planner_obs_tokens", False)
+        stem = obs.get(OBS_CONV_STEM)  # cached output of the frozen conv stages (stage3.StemSource), if any
+        if stem is not None:
+            frozen = self.mcfg.freeze_conv_stages
+            if not frozen or self.encoder.vision.stem_stages(stem.shape[3:]) != frozen:
+                raise DataError(f"batch carries a cached conv stem of shape {tuple(stem.shape[3:])} but memory.freeze_conv_stages="
+                                f"{frozen}: the stem must be the output of exactly the frozen stages (rebuild the cache, or set "
+                                "memory.cache_features=false)")
+        kw = {} if stem is None else {"stem": stem}  # (an encoder without a ConvEncoder never gets one)
         if want_tokens or self.spatial_read is not None:
             from himem.models.planner import OBS_TOKENS
 
-            enc = self.encoder.encode(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask)
+            enc = self.encoder.encode(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask, **kw)
             if want_tokens:
                 obs[OBS_TOKENS] = enc.tokens  # (B, T, N, D)
             if self.spatial_read is not None:
                 obs[OBS_SPATIAL_MAP] = enc.spatial_map  # (B, T, V, C, h, w)
             return enc.x
-        return self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask)  # (B, T, D)
+        return self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask, **kw)  # (B, T, D)
 
     # ---- parallel training pass ---------------------------------------------------------------------------------
     def run_parallel(self, batch: dict, teacher: bool | None = None) -> tuple[PassOutput, dict, dict[str, Tensor]]:
@@ -292,7 +305,7 @@ class HiMemWAM(nn.Module):
         with torch.no_grad():
             xd = x.detach()
             for iters in range(1, self.mcfg.fixed_point_iters + 1):
-                o = self._pass(xd, tg["obs"], gamma, written)
+                o = self._pass(xd, tg["obs"], gamma, written, actions=False)  # flags and tokens only
                 new_written = o.written & tg["step"]
                 flips = int((new_written != written).sum())
                 residual = float((o.gamma - gamma).abs().max()) if gamma.numel() else 0.0

@@ -88,6 +88,15 @@ class ConvEncoder(nn.Module):
         for st in self.stages[:n]:
             st.requires_grad_(False)
 
+    def stem_stages(self, shape) -> int:
+        """How many stages a map of shape (C, h, w) has been through: the n of ``stem(frames, n)``."""
+        for n in range(1, len(self.stages) + 1):
+            if tuple(shape) == (self.stage_channels(n - 1), self.stage_size(n - 1), self.stage_size(n - 1)):
+                return n
+        raise DataError(f"ConvEncoder: a stem map must be (C, h, w) of one of the stages "
+                        f"{[(self.stage_channels(i), self.stage_size(i), self.stage_size(i)) for i in range(len(self.stages))]}, "
+                        f"got {tuple(shape)}; it must come from stem(frames, n) of this encoder at data.image_size")
+
     def stage_channels(self, stage: int) -> int:
         """Channels of the map after stage ``stage`` (Python index into ``widths``)."""
         return self.stages[stage].down[0].out_channels
@@ -96,18 +105,48 @@ class ConvEncoder(nn.Module):
         """Side of the map after stage ``stage`` (Python index into ``widths``)."""
         return self.image_size // 2 ** (range(len(self.stages))[stage] + 1)
 
-    def forward_with_map(self, x: torch.Tensor, stage: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N, in_ch, S, S) -> (N, out_dim) and the map after stage ``stage``: (N, widths[stage], S', S')."""
+    def stem(self, x: torch.Tensor, n: int) -> torch.Tensor:
+        """(N, in_ch, S, S) -> the map after the first ``n`` stages: (N, widths[n-1], S / 2^n, S / 2^n) (``n`` >= 1)."""
+        if not 1 <= n <= len(self.stages):
+            raise ConfigError(f"ConvEncoder.stem: expected 1..{len(self.stages)} stages, got {n}")
+        return self.stages[:n](self._check(x))
+
+    def _check_stem(self, x: torch.Tensor, start: int) -> torch.Tensor:
+        c, s = self.stage_channels(start - 1), self.stage_size(start - 1)
+        if x.ndim != 4 or x.shape[1:] != (c, s, s):
+            raise DataError(f"ConvEncoder: a map after the first {start} stage(s) must be (N, {c}, {s}, {s}), got "
+                            f"{tuple(x.shape)}; it must come from stem(frames, {start}) of this encoder at data.image_size")
+        return x.contiguous(memory_format=torch.channels_last) if x.device.type == "cpu" else x
+
+    def forward_with_map(self, x: torch.Tensor, stage: int, start: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, in_ch, S, S) -> (N, out_dim) and the map after stage ``stage``: (N, widths[stage], S', S').
+
+        ``start`` > 0: ``x`` is already the map after the first ``start`` stages (``stem(frames, start)``, e.g. cached
+        while those stages are frozen) and only the later stages run; ``stage`` must then be one of them.
+        """
         if self.proj is None:
             raise ConfigError("ConvEncoder was built with out_dim=0 (feature map only); call feature_map(x)")
-        x = self._check(x)
         keep = range(len(self.stages))[stage]
+        if start and keep < start:
+            raise ConfigError(f"ConvEncoder: the map of stage {keep} is inside the {start} stage(s) given as input; "
+                              "use a later spatial stage or no stem input")
+        x = self._check_stem(x, start) if start else self._check(x)
         mid = None
         for i, st in enumerate(self.stages):
+            if i < start:
+                continue
             x = st(x)
             if i == keep:
                 mid = x
         return self.proj(x), mid
+
+    def forward_from(self, x: torch.Tensor, start: int) -> torch.Tensor:
+        """The map after the first ``start`` stages -> (N, out_dim): the rest of ``forward`` (``start`` = 0: frames)."""
+        if self.proj is None:
+            raise ConfigError("ConvEncoder was built with out_dim=0 (feature map only); call feature_map(x)")
+        if not start:
+            return self.forward(x)
+        return self.proj(self.stages[start:](self._check_stem(x, start)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.proj is None:

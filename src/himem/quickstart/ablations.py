@@ -3,7 +3,7 @@
 - ``himem``: the full method (Stage II skills + gated memory).
 - ``no_memory``: ``memory.enabled=false`` (c^m = 0, no bank), everything else equal.
 - ``no_stage2`` (the paper's "w/o Stage II"): no skill discovery and no latent pretraining. Stage III starts from
-  random weights (``memory.init_from_stage2=false``, encoder trained, not frozen), there are no skill targets
+  random weights (``memory.init_from_stage2=false``, the whole encoder trained, nothing frozen), there are no skill targets
   (zbar^h = 0, ``alpha_h = 0``), and the memory's write labels are *fixed-interval* boundaries (every K steps)
   instead of discovered skill boundaries. Trained under ``RUN_no_stage2/``.
 - ``dense_history`` (RMBench's observation-history design): memory written at *every* step, so the bank holds
@@ -55,7 +55,8 @@ def variant_config(cfg: HiMemConfig, variant: str) -> HiMemConfig:
     if variant == "no_memory":
         return apply_overrides(cfg, ["memory.enabled=false"])
     if variant == "no_stage2":
-        return apply_overrides(cfg, ["memory.init_from_stage2=false", "memory.freeze_encoder=false", "memory.alpha_h=0.0"])
+        return apply_overrides(cfg, ["memory.init_from_stage2=false", "memory.freeze_encoder=false", "memory.freeze_conv_stages=0",
+                                     "memory.alpha_h=0.0"])
     if variant == "dense_history":
         return apply_overrides(cfg, [f"memory.teacher_warmup_steps={cfg.train3.steps}", "memory.alpha_b=0.0"])
     raise ValueError(f"unknown variant {variant!r}")

@@ -120,6 +120,54 @@ class FeatureSource:
         return out
 
 
+class StemSource:
+    """Cached output of the frozen first stages of the encoder's ConvEncoder (memory.freeze_conv_stages = n) for every
+    frame: a PerStepSource of (T, V, C, h, w) rows, stored as float16 (half the memory of float32; the pass on it agrees
+    with the pass on the frames to ~1e-3, tested).
+
+    Frames go through the sampler's own ``frames_to_tensor``. The later stages, the projection, the pixel query and
+    the rest of E_theta still run, with gradient, on every training step; only the frozen stages' forward is saved.
+    """
+
+    def __init__(self, encoder, store: EpisodeStore, cameras, image_size: int, stages: int, episodes,
+                 batch_steps: int = 64, progress: bool = False):
+        import torch
+
+        from himem.data.transforms import frames_to_tensor
+
+        self.stages = int(stages)
+        self.rows: dict[int, np.ndarray] = {}
+        vision = encoder.vision
+        device = next(vision.parameters()).device
+        was_training = vision.training
+        vision.eval()
+        it = episodes
+        if progress:
+            from tqdm.auto import tqdm
+
+            it = tqdm(episodes, desc="stage3/conv stem", unit="ep")
+        with torch.no_grad():
+            for i in it:
+                ep = store.read_episode(i, cameras=cameras)
+                frames = np.stack([ep.images[c] for c in cameras], axis=1)  # (T, V, H, W, 3)
+                out = []
+                for a in range(0, ep.length, batch_steps):
+                    img = frames_to_tensor(frames[a : a + batch_steps], image_size).to(device)  # (n, V, 3, S, S)
+                    m = vision.stem(img.flatten(0, 1), self.stages)  # (n*V, C, h, w)
+                    out.append(m.reshape(*img.shape[:2], *m.shape[1:]).to(torch.float16).cpu().numpy())
+                self.rows[i] = np.concatenate(out)  # (T, V, C, h, w)
+        vision.train(was_training)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in self.rows.values())
+
+    def sources(self) -> dict:
+        from himem.models.himem_wam import OBS_CONV_STEM
+
+        return {OBS_CONV_STEM: _ArraySource(self.rows)}
+
+
 class _ArraySource:
     def __init__(self, arrays: dict[int, np.ndarray]):
         self.arrays = arrays
@@ -131,6 +179,18 @@ class _ArraySource:
 def use_feature_cache(cfg: HiMemConfig) -> bool:
     """Cached features need a frozen encoder and a planner that reads no raw images (the small one)."""
     return cfg.memory.freeze_encoder and cfg.memory.cache_features and getattr(cfg.policy, "planner", "small") == "small"
+
+
+def use_stem_cache(cfg: HiMemConfig) -> bool:
+    """Cache the frozen conv stages' output (memory.freeze_conv_stages) when the whole encoder is not cached anyway and
+    no spatial query reads a map inside the frozen stages."""
+    n = cfg.memory.freeze_conv_stages
+    if not (n and cfg.memory.cache_features) or use_feature_cache(cfg) or cfg.memory.freeze_encoder:
+        return False
+    pol = cfg.policy
+    if getattr(pol, "spatial_queries", 0) and getattr(pol, "spatial_source", "stage") != "pixels":
+        return range(len(pol.image_widths))[pol.spatial_stage] >= n
+    return True
 
 
 def window_length(cfg: HiMemConfig, store: EpisodeStore, episodes) -> int:
@@ -228,21 +288,29 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     if cfg.memory.init_from_stage2 and s2.exists():  # a resumed checkpoint overwrites these weights
         init_from_stage2(model, s2)
         full["_stage3"]["initialised_from"] = str(s2)
-    elif cfg.memory.freeze_encoder:
-        raise DataError(f"memory.freeze_encoder=true needs a trained encoder from {s2}; run Stage II first "
-                        "(or set memory.freeze_encoder=false, or memory.init_from_stage2=true)")
+    elif cfg.memory.freeze_encoder or cfg.memory.freeze_conv_stages:
+        what = "freeze_encoder=true" if cfg.memory.freeze_encoder else f"freeze_conv_stages={cfg.memory.freeze_conv_stages}"
+        off = "freeze_encoder=false" if cfg.memory.freeze_encoder else "freeze_conv_stages=0"
+        raise DataError(f"memory.{what} keeps Stage II weights, but there is no Stage II checkpoint to take them from "
+                        f"({s2}{' is not used: memory.init_from_stage2=false' if s2.exists() else ' does not exist'}); run Stage II "
+                        f"first (or set memory.{off}, or memory.init_from_stage2=true)")
     else:  # no Stage II to take the encoder's palette from (a resumed checkpoint overwrites it)
         from himem.models.encoder import init_palette_from_store
 
         init_palette_from_store(model.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, seed=cfg.seed)
-    if use_feature_cache(cfg):  # encode every frame once with the frozen encoder; train without images
-        if resume:
-            from himem.train.checkpoint import latest_checkpoint, load_checkpoint
+    if resume and (use_feature_cache(cfg) or use_stem_cache(cfg)):
+        from himem.train.checkpoint import latest_checkpoint, load_checkpoint
 
-            last = latest_checkpoint(out)
-            if last is not None:  # the frozen encoder weights of the run being resumed
-                st, _, _ = load_checkpoint(last)
-                model.load_state_dict({k: v for k, v in st.items() if k.startswith("encoder.")}, strict=False)
+        last = latest_checkpoint(out)
+        if last is not None:  # cache with the (frozen) encoder weights of the run being resumed
+            st, _, _ = load_checkpoint(last)
+            model.load_state_dict({k: v for k, v in st.items() if k.startswith("encoder.")}, strict=False)
+    full["_stage3"]["stem_cache"] = use_stem_cache(cfg)
+    if use_stem_cache(cfg):  # the frozen conv stages run once per frame, not once per step
+        stem = StemSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, cfg.memory.freeze_conv_stages,
+                          train_eps, progress=progress)
+        sources.update(stem.sources())
+    if use_feature_cache(cfg):  # encode every frame once with the frozen encoder; train without images
         feats = FeatureSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, stats, train_eps,
                               tokens=bool(getattr(cfg.policy, "planner_obs_tokens", False)), progress=progress)
         sources.update(feats.sources())
