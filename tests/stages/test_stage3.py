@@ -217,9 +217,9 @@ def test_freeze_conv_stages_keeps_the_first_stages_and_trains_the_rest(tmp_path)
     ck = stage3.train(cfg, run, progress=False, sources=sources)
     state, config, _ = load_checkpoint(ck)
     assert config["memory"]["freeze_conv_stages"] == 1
-    for k in s2:
+    for k, v in s2.items():
         if k.startswith("encoder.vision.stages.0."):
-            assert torch.equal(state[k], s2[k]), k
+            assert torch.equal(state[k], v), k
     changed = [k for k in s2 if k.startswith("encoder.vision.stages.1.") and not torch.equal(state[k], s2[k])]
     assert changed, "the unfrozen conv stage did not train"
     bad = dataclasses.replace(cfg.memory, freeze_conv_stages=len(cfg.policy.image_widths) + 1)
