@@ -252,6 +252,10 @@ def test_conv_stem_cache_matches_the_live_encoder_and_is_used_by_train(tmp_path)
     assert stem.rows[0].shape == (T, V, cfg.policy.image_widths[0], 16, 16) and stem.rows[0].dtype == np.float16
     ds_img = stage3.build_dataset(cfg, store, stats, store.episode_indices(), sources)
     ds_stem = stage3.build_dataset(cfg, store, stats, store.episode_indices(), {**sources, **stem.sources()})
+    # the frames the dataset holds in RAM give the same stem as a fresh read of the store
+    stem_ram = stage3.StemSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, 1, store.episode_indices(),
+                                 frames_of=ds_img.frames)
+    assert all(np.array_equal(stem_ram.rows[i], stem.rows[i]) for i in store.episode_indices())
     idx = [0, 5, 25]
     b_img, b_stem = default_collate([ds_img[i] for i in idx]), default_collate([ds_stem[i] for i in idx])
     assert OBS_CONV_STEM in b_stem

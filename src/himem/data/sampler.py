@@ -78,6 +78,13 @@ class WindowDataset(Dataset):
             for i in self.episodes:
                 self._mem[i] = self._load(i, 0, self.lengths[i])
 
+    def frames(self, i: int) -> np.ndarray:
+        """All frames of episode ``i``: (T, V, H, W, 3) uint8 in ``cameras`` order, from RAM when ``in_memory``."""
+        ep = self._mem.get(i)
+        if ep is None or not self.load_images:
+            ep = self.store.read_episode(i, cameras=self.cameras)
+        return np.stack([ep.images[c] for c in self.cameras], axis=1)
+
     def item_lengths(self) -> list[int]:
         """Valid (unpadded) steps of every item, in index order (for length-grouped batches)."""
         return [min(self.L, self.lengths[i] - s) for i, s in self.index]

@@ -130,10 +130,17 @@ class StemSource:
     """
 
     def __init__(self, encoder, store: EpisodeStore, cameras, image_size: int, stages: int, episodes,
-                 batch_steps: int = 64, progress: bool = False):
+                 batch_steps: int = 64, progress: bool = False, frames_of: Callable[[int], np.ndarray] | None = None):
+        """``frames_of(i) -> (T, V, H, W, 3)`` uint8 supplies an episode's frames (e.g. ``WindowDataset.frames``, which has
+        them in RAM already); by default they are read from ``store``."""
         import torch
 
         from himem.data.transforms import frames_to_tensor
+
+        if frames_of is None:
+            def frames_of(i):
+                ep = store.read_episode(i, cameras=cameras)
+                return np.stack([ep.images[c] for c in cameras], axis=1)
 
         self.stages = int(stages)
         self.rows: dict[int, np.ndarray] = {}
@@ -148,10 +155,9 @@ class StemSource:
             it = tqdm(episodes, desc="stage3/conv stem", unit="ep")
         with torch.no_grad():
             for i in it:
-                ep = store.read_episode(i, cameras=cameras)
-                frames = np.stack([ep.images[c] for c in cameras], axis=1)  # (T, V, H, W, 3)
+                frames = frames_of(i)  # (T, V, H, W, 3)
                 out = []
-                for a in range(0, ep.length, batch_steps):
+                for a in range(0, len(frames), batch_steps):
                     img = frames_to_tensor(frames[a : a + batch_steps], image_size).to(device)  # (n, V, 3, S, S)
                     m = vision.stem(img.flatten(0, 1), self.stages)  # (n*V, C, h, w)
                     out.append(m.reshape(*img.shape[:2], *m.shape[1:]).to(torch.float16).cpu().numpy())
@@ -306,15 +312,15 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
             st, _, _ = load_checkpoint(last)
             model.load_state_dict({k: v for k, v in st.items() if k.startswith("encoder.")}, strict=False)
     full["_stage3"]["stem_cache"] = use_stem_cache(cfg)
-    if use_stem_cache(cfg):  # the frozen conv stages run once per frame, not once per step
-        stem = StemSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, cfg.memory.freeze_conv_stages,
-                          train_eps, progress=progress)
-        sources.update(stem.sources())
     if use_feature_cache(cfg):  # encode every frame once with the frozen encoder; train without images
         feats = FeatureSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, stats, train_eps,
                               tokens=bool(getattr(cfg.policy, "planner_obs_tokens", False)), progress=progress)
         sources.update(feats.sources())
     ds = build_dataset(cfg, store, stats, train_eps, sources, load_images=not use_feature_cache(cfg))
+    if use_stem_cache(cfg):  # the frozen conv stages run once per frame (on the frames the dataset holds), not per step
+        stem = StemSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, cfg.memory.freeze_conv_stages,
+                          train_eps, progress=progress, frames_of=ds.frames)
+        ds.sources.update(stem.sources())
     full["_stage3"]["window_length"] = ds.L
     trainer = Trainer(model, ds, cfg.train3, out, full, norm_stats=stats, seed=cfg.seed, progress=progress,
                       collate_fn=trim_collate(cfg.data.chunk), desc="stage3" if cfg.memory.enabled else "stage3_no_memory")
