@@ -72,3 +72,17 @@ def test_collect_append_resumes_instead_of_storing_seeds_twice(tmp_path):
     again = collect("pick_place", 4, out, **kw)  # a finished collection is a no-op
     assert again["attempts"] == 0 and again["episodes_stored"] == 4 and len(EpisodeStore(out)) == 5
     assert stored_seeds(store, "pick_place", seed_start=100) == []  # another seed range collects anew
+
+
+def test_parallel_collection_stores_episodes_in_seed_order(tmp_path):
+    """With 2 workers, episode i of the store is the same seed in every run (the parent appends in seed order), so
+    everything downstream (splits, batches) is reproducible from the seed."""
+    from himem.cli.collect import collect
+
+    kw = {"workers": 2, "progress": False, "image_size": 16, "delay": 2}
+    s = collect("press_button", 5, tmp_path / "a", **kw)
+    store = EpisodeStore(tmp_path / "a")
+    seeds = [int(store.info(i).metadata["seed"]) for i in store.episode_indices()]
+    assert seeds == sorted(seeds) == s["seeds_stored"] and len(seeds) == 5
+    collect("press_button", 5, tmp_path / "b", **kw)
+    assert EpisodeStore(tmp_path / "b").fingerprint() == store.fingerprint()

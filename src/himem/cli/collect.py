@@ -53,20 +53,18 @@ def _env_kwargs(args) -> dict:
             "delay": args.delay, "delay_mode": args.delay_mode, "instruction_split": args.instruction_split}
 
 
-def _init(task: str, env_kwargs: dict, store_root: str, noise: tuple[float, float] = (0.0, 0.5)) -> None:
+def _init(task: str, env_kwargs: dict, noise: tuple[float, float] = (0.0, 0.5)) -> None:
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from himem.workers import watch_parent
 
     watch_parent()
-    from himem.data.store import EpisodeStore
     from himem.envs import make_env
     from himem.envs.experts import make_expert
 
     _W["env"] = env = make_env(task, **env_kwargs)
     _W["expert"] = make_expert(env)
-    _W["store"] = EpisodeStore(store_root)
     _W["noise"] = noise
 
 
@@ -140,11 +138,10 @@ def record_episode(env, expert, seed: int, noise: float = 0.0, noise_prob: float
     return ep, stats
 
 
-def _collect_one(seed: int) -> dict:
-    ep, stats = record_episode(_W["env"], _W["expert"], seed, *_W["noise"])
-    if ep is not None:
-        stats["index"] = _W["store"].append(ep)
-    return stats
+def _record_one(seed: int):
+    """Worker: record one episode; the parent appends it (in seed order, so a store's episode order never depends on
+    which worker finished first)."""
+    return record_episode(_W["env"], _W["expert"], seed, *_W["noise"])
 
 
 def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_start: int = 0, append: bool = False,
@@ -181,16 +178,20 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
     bar = tqdm(total=episodes, initial=min(len(resumed), episodes), desc=f"collect {task}", unit="ep", disable=not progress)
     pool = None
     if todo and workers > 1:
-        pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(task, env_kwargs, str(store.root), (noise, noise_prob)))
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(task, env_kwargs, (noise, noise_prob)))
     elif todo:
-        _init(task, env_kwargs, str(store.root), (noise, noise_prob))
+        _init(task, env_kwargs, (noise, noise_prob))
     try:
         while sum(s["success"] for s in stats) < todo and len(stats) < max_attempts:
             need = min(todo - sum(s["success"] for s in stats), max_attempts - len(stats))
             seeds = list(range(next_seed, next_seed + need))
             next_seed += need
-            it = pool.imap_unordered(_collect_one, seeds) if pool else map(_collect_one, seeds)
-            for s in it:
+            # ordered: episode i of the store is the same seed in every run, whatever the workers' timing (a run is
+            # then reproducible from its seed; with imap_unordered 228 of 800 quickstart episodes changed places)
+            it = pool.imap(_record_one, seeds) if pool else map(_record_one, seeds)
+            for ep, s in it:
+                if ep is not None:
+                    s["index"] = store.append(ep)
                 stats.append(s)
                 bar.update(int(s["success"]))
                 bar.set_postfix(failed=sum(not x["success"] for x in stats))
