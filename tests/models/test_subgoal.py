@@ -85,36 +85,3 @@ def test_no_memory_ablation_gets_the_same_subgoal_loss():
     m = make_model(cfg)
     _, metrics = m(_batch(cfg))
     assert m.memory is None and metrics["loss/subgoal"] > 0
-
-
-def test_subgoal_to_decoder_feeds_the_relative_event_positions_to_the_decoder():
-    """memory.subgoal_to_decoder: the decoder reads W (G(x~) - p[position dims]); W starts at zero (same actions as
-    without it), L_act trains W but not the subgoal head through it, parallel == sequential, and it needs the head."""
-    from test_himem_wam import assert_outputs_equal, visible_memory
-
-    cfg = _cfg(subgoal_to_decoder=True, teacher_warmup_steps=1000)
-    m = visible_memory(make_model(cfg, seed=2))
-    ref = visible_memory(make_model(_cfg(teacher_warmup_steps=1000), seed=2))
-    assert m.subgoal_in is not None and ref.subgoal_in is None
-    missing, unexpected = m.load_state_dict(ref.state_dict(), strict=False)
-    assert not unexpected and sorted(missing) == ["subgoal_in.bias", "subgoal_in.weight"]
-    b = _batch(cfg, B=2, L=24)
-    with torch.no_grad():
-        torch.testing.assert_close(m.run_parallel(b)[0].act.actions, ref.run_parallel(b)[0].act.actions)
-    torch.nn.init.normal_(m.subgoal_in.weight, std=0.5)
-    out, tg, _ = m.run_parallel(b)
-    l_act = m.action_decoder.loss(out.act, tg["act"], tg["act_mask"])
-    l_act.backward()
-    assert m.subgoal_in.weight.grad.abs().sum() > 0
-    assert m.subgoal.net[0].weight.grad is None or m.subgoal.net[0].weight.grad.abs().sum() == 0  # detached
-    b2 = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in b.items()}
-    b2[C.OBS_PROPRIO][..., 0] += 1.0  # the end-effector position enters the decoder directly
-    with torch.no_grad():
-        a1, a2 = m.run_parallel(b)[0].act.actions, m.run_parallel(b2)[0].act.actions
-        assert not torch.allclose(a1, a2)
-        m.eval()
-        p, tg, _ = m.run_parallel(b, teacher=True)
-        s, _ = m.run_sequential(b, teacher=True)
-    assert_outputs_equal(p, s, atol=1e-5, step=tg["step"])
-    with pytest.raises(ConfigError, match="memory.subgoal_to_decoder"):
-        tiny_cfg(subgoal_to_decoder=True)

@@ -56,9 +56,6 @@ class MemoryConfig:
     subgoal_events: int = 0  # J: x~_t also predicts the end-effector position at the next J gripper events (grasp or
     #                          release) after t, taken from the demonstration; 0 = off (the paper's L_ft exactly)
     subgoal_weight: float = 1.0  # weight of L_sub (masked MSE in normalized proprio units) in L_ft
-    subgoal_to_decoder: bool = False  # the action decoder also reads where the next J predicted events are relative to
-    #                                   the end effector: W (G(x~_t) - p_t[position_dims]), the subgoal head's output
-    #                                   (detached) minus the current position, added to its input x~_t (W zero-initialised)
     gripper_dims: list[int] = field(default_factory=lambda: [3])  # action dims of the gripper command (one per arm;
     #                                                                the suite's [dx, dy, dz, grip] per arm: 3, or 3,7)
     position_dims: list[int] = field(default_factory=lambda: [0, 1, 2])  # proprio dims of the end-effector position
@@ -96,9 +93,6 @@ class MemoryConfig:
         check(0.0 < self.chunk_discount <= 1.0, "memory.chunk_discount", f"expected in (0, 1] (1 = uniform), got {self.chunk_discount}")
         check(self.subgoal_events >= 0, "memory.subgoal_events", f"expected >= 0 (0 = off), got {self.subgoal_events}")
         check(self.subgoal_weight >= 0, "memory.subgoal_weight", f"loss weights must be >= 0, got {self.subgoal_weight}")
-        check(not self.subgoal_to_decoder or self.subgoal_events > 0, "memory.subgoal_to_decoder",
-              f"feeds the subgoal head's predictions to the decoder: it needs memory.subgoal_events >= 1 (got "
-              f"{self.subgoal_events}); or set subgoal_to_decoder=false")
         for name in ("gripper_dims", "position_dims"):
             dims = getattr(self, name)
             check(len(dims) >= 1 and all(d >= 0 for d in dims) and len(set(dims)) == len(dims), f"memory.{name}",

@@ -141,11 +141,6 @@ class HiMemWAM(nn.Module):
             m = cfg.memory
             check_dims(m, spec.action_dim, spec.proprio_dim)  # fail at build time, not at the first batch
             self.subgoal = SubgoalHead(d, m.subgoal_events, len(m.position_dims), m.gate_hidden)
-        self.subgoal_in = None  # memory.subgoal_to_decoder: W, (G(x~) - p[position dims]) flattened -> a term of the decoder's input
-        if self.subgoal is not None and cfg.memory.subgoal_to_decoder:
-            self.subgoal_in = nn.Linear(cfg.memory.subgoal_events * len(cfg.memory.position_dims), d)
-            nn.init.zeros_(self.subgoal_in.weight)  # starts as the decoder without it
-            nn.init.zeros_(self.subgoal_in.bias)
         self.register_buffer("model_spec", spec.as_tensor())  # persisted: rebuild without the store
         if cfg.memory.freeze_encoder:
             self.encoder.requires_grad_(False)  # the Trainer optimizes only parameters that require grad
@@ -184,7 +179,7 @@ class HiMemWAM(nn.Module):
         plan = self.planner(x_tilde, c_m, obs)
         z_h, b_logit = plan.z_h, plan.b_logit  # (B, T, D_h), (B, T)
         z_l = self.executor(x_tilde, z_h)  # (B, T, K, D_l)
-        act = self.action_decoder(z_l, self._decoder_input(x_tilde, obs)) if actions else None  # (B, T, K, A)
+        act = self.action_decoder(z_l, x_tilde) if actions else None  # (B, T, K, A)
         if self.memory is not None:
             write_logit = self.memory.write_logit(x_tilde, z_h, torch.sigmoid(b_logit))  # (B, T)
             gamma = self.memory.candidate(x_tilde, z_h, masked_mean_pool(z_l))  # (B, T, D_m)
@@ -194,15 +189,6 @@ class HiMemWAM(nn.Module):
         written = torch.sigmoid(write_logit) > self.mcfg.write_threshold
         return PassOutput(x=x, x_tilde=x_tilde, c_m=c_m, alpha_r=alpha_r, z_h=z_h, b_logit=b_logit, z_l=z_l, act=act,
                           write_logit=write_logit, gamma=gamma, written=written, bank_size=bank_size)
-
-    def _decoder_input(self, x_tilde: Tensor, obs: dict | None) -> Tensor:
-        """x~ (B, T, D), plus W (G(x~) - p) with memory.subgoal_to_decoder: the next J events relative to the end effector."""
-        if self.subgoal_in is None:
-            return x_tilde
-        prop = _require(obs or {}, C.OBS_PROPRIO, "proprio (memory.subgoal_to_decoder reads the end-effector position)")
-        pos = prop[..., list(self.mcfg.position_dims)].to(x_tilde.dtype)  # (B, T, P)
-        rel = self.subgoal(x_tilde).detach() - pos[:, :, None]  # (B, T, J, P)
-        return x_tilde + self.subgoal_in(rel.flatten(2))
 
     def _pass(self, x: Tensor, obs: dict | None, bank_gamma: Tensor, bank_written: Tensor, actions: bool = True) -> PassOutput:
         """Parallel pass: the bank at t = bank_gamma at the steps tau < t with bank_written (compressed past N_max)."""
