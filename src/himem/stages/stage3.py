@@ -66,6 +66,15 @@ def default_sources(cfg: HiMemConfig, run: Path, store: EpisodeStore) -> dict:
     return {C.LATENT_L: lat, **skill_sources(labels)}
 
 
+def _episode_bar(episodes, desc: str, progress: bool):
+    """The episodes, behind a tqdm bar when ``progress``."""
+    if not progress:
+        return episodes
+    from tqdm.auto import tqdm
+
+    return tqdm(episodes, desc=desc, unit="ep")
+
+
 class FeatureSource:
     """Cached x_t = E(o_t, p_t, l) (and tokens) of every step, from a frozen encoder: a PerStepSource, T rows.
 
@@ -86,13 +95,8 @@ class FeatureSource:
         device = next(encoder.parameters()).device
         was_training = encoder.training
         encoder.eval()
-        it = episodes
-        if progress:
-            from tqdm.auto import tqdm
-
-            it = tqdm(episodes, desc="stage3/encode", unit="ep")
         with torch.no_grad():
-            for i in it:
+            for i in _episode_bar(episodes, "stage3/encode", progress):
                 ep = store.read_episode(i, cameras=cameras)
                 frames = np.stack([ep.images[c] for c in cameras], axis=1)  # (T, V, H, W, 3)
                 prop = norm.normalize(C.PROPRIO, ep.proprio).astype(np.float32)
@@ -148,13 +152,8 @@ class StemSource:
         device = next(vision.parameters()).device
         was_training = vision.training
         vision.eval()
-        it = episodes
-        if progress:
-            from tqdm.auto import tqdm
-
-            it = tqdm(episodes, desc="stage3/conv stem", unit="ep")
         with torch.no_grad():
-            for i in it:
+            for i in _episode_bar(episodes, "stage3/conv stem", progress):
                 frames = frames_of(i)  # (T, V, H, W, 3)
                 out = []
                 for a in range(0, len(frames), batch_steps):
