@@ -83,7 +83,7 @@ class WindowDataset(Dataset):
         ep = self._mem.get(i)
         if ep is None or not self.load_images:
             ep = self.store.read_episode(i, cameras=self.cameras)
-        return np.stack([ep.images[c] for c in self.cameras], axis=1)
+        return stack_views(ep, self.cameras)
 
     def item_lengths(self) -> list[int]:
         """Valid (unpadded) steps of every item, in index order (for length-grouped batches)."""
@@ -132,6 +132,11 @@ class WindowDataset(Dataset):
             item[key] = torch.from_numpy(_pad_rows(rows.astype(np.float32), self.L, "zero"))
             item[f"{key}_mask"] = torch.from_numpy(m)
         return item
+
+
+def stack_views(ep, cameras) -> np.ndarray:
+    """An episode's frames of ``cameras``, view axis second: (T, V, H, W, 3) uint8."""
+    return np.stack([ep.images[c] for c in cameras], axis=1)
 
 
 def chunk_targets(seq: torch.Tensor, mask: torch.Tensor, K: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -332,8 +332,8 @@ class ObservationEncoder(nn.Module):
             if stem.ndim != 6 or stem.shape[:3] != (B, T, self.cameras):
                 raise DataError(f"ObservationEncoder: stem must be (B={B}, T={T}, V={self.cameras}, C, h, w), got {tuple(stem.shape)}")
             start = self.vision.stem_stages(stem.shape[3:])
-            conv_in = stem.flatten(0, 2).float()
-            conv_in = conv_in if keep is None else conv_in[keep]  # (n, C, h, w)
+            conv_in = stem.flatten(0, 2)
+            conv_in = (conv_in if keep is None else conv_in[keep]).float()  # (n, C, h, w)
         if self.spatial_source == "pixels":  # the spatial map is the frame itself
             fmap = frames
             v = self.vision.forward_from(conv_in, start)  # (n, D)

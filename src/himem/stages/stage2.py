@@ -34,6 +34,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from himem import constants as C
+from himem.data.sampler import stack_views
 from himem.data.store import EpisodeStore, atomic_write_text
 from himem.errors import DataError, StaleCacheError
 from himem.models import skills as S
@@ -73,7 +74,7 @@ class DiscoveryDataset(Dataset):
         """(V, H, W, 3) uint8 frame t of episode i (whole episode cached on first use)."""
         if i not in self._frames:
             ep = self.store.read_episode(i, cameras=self.cameras)
-            self._frames[i] = np.stack([ep.images[c] for c in self.cameras], axis=1)  # (T, V, H, W, 3)
+            self._frames[i] = stack_views(ep, self.cameras)  # (T, V, H, W, 3)
         return self._frames[i][t]
 
     def __getitem__(self, k: int) -> dict:

@@ -87,6 +87,7 @@ class FeatureSource:
         import torch
 
         from himem.data.normalize import Normalizer
+        from himem.data.sampler import stack_views
         from himem.data.transforms import frames_to_tensor
 
         norm = Normalizer(stats)
@@ -98,7 +99,7 @@ class FeatureSource:
         with torch.no_grad():
             for i in _episode_bar(episodes, "stage3/encode", progress):
                 ep = store.read_episode(i, cameras=cameras)
-                frames = np.stack([ep.images[c] for c in cameras], axis=1)  # (T, V, H, W, 3)
+                frames = stack_views(ep, cameras)  # (T, V, H, W, 3)
                 prop = norm.normalize(C.PROPRIO, ep.proprio).astype(np.float32)
                 xs, ts = [], []
                 for a in range(0, ep.length, batch_steps):
@@ -139,12 +140,12 @@ class StemSource:
         them in RAM already); by default they are read from ``store``."""
         import torch
 
+        from himem.data.sampler import stack_views
         from himem.data.transforms import frames_to_tensor
 
         if frames_of is None:
             def frames_of(i):
-                ep = store.read_episode(i, cameras=cameras)
-                return np.stack([ep.images[c] for c in cameras], axis=1)
+                return stack_views(store.read_episode(i, cameras=cameras), cameras)
 
         self.stages = int(stages)
         self.rows: dict[int, np.ndarray] = {}
@@ -162,10 +163,6 @@ class StemSource:
                     out.append(m.reshape(*img.shape[:2], *m.shape[1:]).to(torch.float16).cpu().numpy())
                 self.rows[i] = np.concatenate(out)  # (T, V, C, h, w)
         vision.train(was_training)
-
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in self.rows.values())
 
     def sources(self) -> dict:
         from himem.models.himem_wam import OBS_CONV_STEM
@@ -190,7 +187,7 @@ def use_stem_cache(cfg: HiMemConfig) -> bool:
     """Cache the frozen conv stages' output (memory.freeze_conv_stages) when the whole encoder is not cached anyway and
     no spatial query reads a map inside the frozen stages."""
     n = cfg.memory.freeze_conv_stages
-    if not (n and cfg.memory.cache_features) or use_feature_cache(cfg) or cfg.memory.freeze_encoder:
+    if not (n and cfg.memory.cache_features) or cfg.memory.freeze_encoder:  # (a frozen encoder caches x_t instead)
         return False
     pol = cfg.policy
     if getattr(pol, "spatial_queries", 0) and getattr(pol, "spatial_source", "stage") != "pixels":
