@@ -95,6 +95,22 @@ def test_grounding_warmup_learns_the_named_block_and_resumes(store, tmp_path):
     model.load_state_dict(state)  # the trained head (ground() returns only the encoder's parts)
     trained = within(model, ds, radius=0.1)[0]  # within 10 cm = the right one of 3 slots 30 cm apart
     assert trained >= 0.8 and before < 0.4, (before, trained)
+    assert m["val/within_3cm/pick_named"] == m["val/within_3cm"]  # the store's one task: its share is the whole
+
+
+def test_within_by_task_splits_the_items_by_their_episodes_task(store):
+    from himem.models.encoder import ObservationEncoder
+    from himem.stages.grounding import GroundingFrames, GroundingModel, distances, within_by_task
+
+    cfg = _cfg(store)
+    ds = GroundingFrames(store, list(range(8)), cfg.data.cameras, 16, cfg.memory, frames=2)
+    assert ds.tasks == ["pick_named"] * 16
+    ds.tasks = ["a"] * 6 + ["b"] * 10  # as if the first 3 episodes were of another task
+    model = GroundingModel(ObservationEncoder(cfg.policy, 2, 5, 16), 3)
+    close = (distances(model, ds) < 0.2).float()
+    by = within_by_task(model, ds, radius=0.2)
+    assert set(by) == {"a", "b"}
+    assert by["a"] == pytest.approx(float(close[:6].mean())) and by["b"] == pytest.approx(float(close[6:].mean()))
 
 
 def test_colour_target_is_what_the_wrist_camera_sees_at_the_grasp_and_the_chained_warmup_learns_it(store, tmp_path):

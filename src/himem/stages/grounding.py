@@ -68,7 +68,7 @@ class GroundingFrames(Dataset):
         if colour_of is not None and colour_camera not in store.cameras:
             raise DataError(f"policy.ground_colour_camera: the store has no camera {colour_camera!r} (it has "
                             f"{', '.join(store.cameras)}); name the camera that sees the grasped object, or set ground_colour_weight=0")
-        imgs, instr, tgt, col = [], [], [], []
+        imgs, instr, tgt, col, tasks = [], [], [], [], []
         for i, s0, pos in spans:
             if colour_of is not None:  # the grasped object's colour, seen at the grasp
                 g = store.read_window(i, s0, s0 + 1, cameras=[colour_camera])
@@ -81,11 +81,13 @@ class GroundingFrames(Dataset):
             v = torch.stack([frames_to_tensor(np.asarray(e.images[c]), image_size) for c in cameras], 1)  # (s0, V, 3, S, S)
             imgs.append((v * 255).round().to(torch.uint8))
             instr += [e.instruction] * s0
+            tasks += [e.task] * s0
             tgt.append(np.repeat(pos[None], s0, 0))
             if colour_of is not None:
                 col += [entry] * s0
         self.images = torch.cat(imgs)  # (N, V, 3, S, S) uint8
         self.instructions = instr
+        self.tasks = tasks  # (N,) task name of each item's episode ("" where the store has none)
         self.colour = torch.tensor(col, dtype=torch.long) if colour_of is not None else None  # (N,) palette entries
         y = torch.from_numpy(np.concatenate(tgt))  # (N, P)
         if target_stats is None:
@@ -152,6 +154,20 @@ class GroundingModel(nn.Module):
 @torch.no_grad()
 def within(model: GroundingModel, ds: GroundingFrames, radius: float = 0.03, batch: int = 256) -> tuple[float, float]:
     """(fraction of predictions within ``radius`` of the target in the first two position dims, median distance)."""
+    d = distances(model, ds, batch)
+    return float((d < radius).float().mean()), float(d.median())
+
+
+def within_by_task(model: GroundingModel, ds: GroundingFrames, radius: float = 0.03, batch: int = 256) -> dict[str, float]:
+    """{task: fraction of its items' predictions within ``radius``} over the tasks of ``ds`` (items without a task left out)."""
+    close = (distances(model, ds, batch) < radius).float()
+    names = sorted({t for t in ds.tasks if t})
+    return {t: float(close[torch.tensor([x == t for x in ds.tasks])].mean()) for t in names}
+
+
+@torch.no_grad()
+def distances(model: GroundingModel, ds: GroundingFrames, batch: int = 256) -> Tensor:
+    """(N,) xy distance of every item's prediction from its target, in the store's position units."""
     model.eval()
     d = []
     for s in range(0, len(ds), batch):
@@ -160,8 +176,7 @@ def within(model: GroundingModel, ds: GroundingFrames, radius: float = 0.03, bat
         p = p * ds.std + ds.mean
         d.append((p[:, :2] - ds.raw[idx.start:idx.stop, :2]).norm(dim=-1))
     model.train()
-    d = torch.cat(d)
-    return float((d < radius).float().mean()), float(d.median())
+    return torch.cat(d)
 
 
 @torch.no_grad()
@@ -215,6 +230,8 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
             vds = GroundingFrames(store, val_eps, cfg.data.cameras, cfg.data.image_size, cfg.memory, p.ground_frames,
                                   (ds.mean.numpy(), ds.std.numpy()), **col)
             metrics["val/within_3cm"], metrics["val/median"] = within(model, vds)
+            for t, f in within_by_task(model, vds).items():  # which task's choice the warmup did not learn
+                metrics[f"val/within_3cm/{t}"] = f
             if w_col > 0:
                 metrics["val/colour_acc"] = colour_accuracy(model, vds)
         except DataError:
