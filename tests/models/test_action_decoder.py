@@ -98,28 +98,3 @@ def test_chunk_discount_weights_positions(kind):
     assert dec.loss(out, t_first, full) > dec.loss(out, t_last, full)
     with pytest.raises(Exception, match="chunk_discount"):
         MemoryConfig(chunk_discount=0.0)
-
-
-def test_gripper_weight_scales_the_gripper_dims_of_l_act():
-    """memory.gripper_weight = w: L_act is a weighted mean over the action dims with w on memory.gripper_dims."""
-    from himem.errors import ConfigError
-
-    torch.manual_seed(0)
-    cfg = MemoryConfig(decoder_hidden=32, decoder_layers=1, gripper_weight=4.0, gripper_dims=[3])
-    dec = ActionDecoder(cfg, DL, D, 4, K)
-    out = dec(torch.randn(B, T, K, DL), torch.randn(B, T, D))
-    target, full = out.actions.detach().clone(), torch.ones(B, T, K, dtype=torch.bool)
-    assert dec.loss(out, target, full).item() == pytest.approx(0.0, abs=1e-12)
-    off_grip, off_x = target.clone(), target.clone()
-    off_grip[..., 3] += 1.0
-    off_x[..., 0] += 1.0
-    assert dec.loss(out, off_grip, full).item() == pytest.approx(4 / 7)  # weights (1, 1, 1, 4) / 7
-    assert dec.loss(out, off_x, full).item() == pytest.approx(1 / 7)
-    uniform = ActionDecoder(MemoryConfig(decoder_hidden=32, decoder_layers=1), DL, D, 4, K)
-    assert uniform.loss(out, off_grip, full).item() == pytest.approx(1 / 4)  # 1 = the plain mean
-    with pytest.raises(ConfigError, match="memory.gripper_dims"):
-        ActionDecoder(MemoryConfig(gripper_weight=2.0, gripper_dims=[5]), DL, D, 4, K)
-    with pytest.raises(ConfigError, match="memory.gripper_weight"):
-        MemoryConfig(decoder="gmm", gripper_weight=2.0)
-    with pytest.raises(ConfigError, match="memory.gripper_weight"):
-        MemoryConfig(gripper_weight=0.0)

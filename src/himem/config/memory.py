@@ -41,10 +41,6 @@ class MemoryConfig:
     #                          and reacts at once to cues such as the suite's hold lamp
     temporal_ensemble: float = -1.0  # inference: ACT temporal-ensembling weight m (e.g. 0.01); < 0 = off
     # ---- Stage III loss weights (Eq. app_ft_loss, app_gate_loss) -----------------------------------------------
-    gripper_weight: float = 1.0  # L_act weight of the gripper dims (memory.gripper_dims) against 1 for every other dim
-    #                              (deterministic decoder: a weighted mean over the action dims). 1 = the paper's plain
-    #                              L2. > 1 spends more of L_act on the rare steps where the gripper switches, which an
-    #                              unweighted mean over (dx, dy, dz, grip) gives a quarter of the loss
     chunk_discount: float = 1.0  # L_act weight of chunk position k is chunk_discount^k (1 = the paper's uniform mean).
     # < 1 spends the decoder on the actions that are executed first (n_action_steps=1) rather than on far-future
     # actions, which noisy demonstrations make unpredictable (measured on a BC probe: docs/stage3.md)
@@ -94,10 +90,6 @@ class MemoryConfig:
         check(self.n_action_steps >= 0, "memory.n_action_steps", f"expected >= 0 (0 = the chunk length K), got {self.n_action_steps}")
         check(self.gmm_min_std > 0, "memory.gmm_min_std", f"expected > 0, got {self.gmm_min_std}")
         check(self.gate_pos_weight > 0, "memory.gate_pos_weight", f"expected > 0 (1 = plain BCE), got {self.gate_pos_weight}")
-        check(self.gripper_weight > 0, "memory.gripper_weight", f"expected > 0 (1 = uniform over the action dims), got {self.gripper_weight}")
-        check(self.gripper_weight == 1.0 or self.decoder == "deterministic", "memory.gripper_weight",
-              f"weights the L2 of the deterministic decoder; memory.decoder={self.decoder!r} trains a likelihood: set "
-              "memory.gripper_weight=1 or memory.decoder=deterministic")
         check(0.0 < self.chunk_discount <= 1.0, "memory.chunk_discount", f"expected in (0, 1] (1 = uniform), got {self.chunk_discount}")
         check(self.subgoal_events >= 0, "memory.subgoal_events", f"expected >= 0 (0 = off), got {self.subgoal_events}")
         check(self.subgoal_weight >= 0, "memory.subgoal_weight", f"loss weights must be >= 0, got {self.subgoal_weight}")

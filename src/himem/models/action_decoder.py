@@ -28,7 +28,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from himem.config.memory import MemoryConfig
-from himem.errors import ConfigError
 
 
 @dataclass
@@ -62,14 +61,6 @@ class ActionDecoder(nn.Module):
         self.trunk = nn.Sequential(*layers, nn.GELU())
         out = action_dim if cfg.decoder == "deterministic" else self.m * (1 + 2 * action_dim)
         self.head = nn.Linear(h, out)
-        dim_w = torch.ones(action_dim)  # L_act weight per action dim (memory.gripper_weight on the gripper dims)
-        if cfg.gripper_weight != 1.0:
-            bad = [d for d in cfg.gripper_dims if d >= action_dim]
-            if bad:
-                raise ConfigError(f"memory.gripper_dims: {bad} are not dims of the {action_dim}-dim action; name the gripper "
-                                  "command's dims (the suite's [dx, dy, dz, grip]: 3) or set memory.gripper_weight=1")
-            dim_w[list(cfg.gripper_dims)] = cfg.gripper_weight
-        self.register_buffer("dim_w", dim_w / dim_w.sum(), persistent=False)  # (A,) sums to 1: a weighted mean
 
     def forward(self, z_l: Tensor, x_tilde: Tensor) -> ActionOutput:
         """z_l (B, T, K, D_l) latent chunks, x_tilde (B, T, D) -> ActionOutput with (B, T, K, ...) fields."""
@@ -90,16 +81,10 @@ class ActionDecoder(nn.Module):
     def loss(self, out: ActionOutput, target: Tensor, mask: Tensor) -> Tensor:
         """L_act over valid chunk positions: target (B, T, K, A), mask (B, T, K) bool (labelled and inside).
 
-        deterministic: squared error averaged over the action dims (weighted: ``memory.gripper_weight`` on the gripper
-        dims, 1 on the others); gmm: NLL per action (summed over A). Then averaged over the valid positions with weight
-        ``memory.chunk_discount ** k`` at chunk position k (1: a plain mean).
+        deterministic: mean squared error per action dimension; gmm: NLL per action (summed over A), averaged over
+        the valid positions with weight ``memory.chunk_discount ** k`` at chunk position k (1: a plain mean).
         """
-        if self.cfg.decoder == "deterministic" and self.cfg.gripper_weight != 1.0:
-            per = (out.actions - target).pow(2) @ self.dim_w  # (B, T, K)
-        elif self.cfg.decoder == "deterministic":
-            per = (out.actions - target).pow(2).mean(-1)  # (B, T, K)
-        else:
-            per = self.nll(out, target)  # (B, T, K)
+        per = (out.actions - target).pow(2).mean(-1) if self.cfg.decoder == "deterministic" else self.nll(out, target)  # (B, T, K)
         w = self.cfg.chunk_discount ** torch.arange(per.shape[-1], device=per.device, dtype=per.dtype)  # (K,) position weights
         m = mask.to(per.dtype) * w
         return (per * m).sum() / m.sum().clamp(min=1e-8)
