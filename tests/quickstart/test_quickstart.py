@@ -41,6 +41,12 @@ def test_options_validate():
         QuickstartOptions(out="x", task_episodes={"pick_place": 1})
     o = QuickstartOptions(out="x", episodes=50, task_episodes={"pick_place": 800})
     assert o.episodes_of("pick_place") == 800 and o.episodes_of("put_back_block") == 50
+    assert o.episodes_of("observe_and_pick_up") == 150  # the default scale (DEFAULT_TASK_SCALE)
+    assert QuickstartOptions(out="x", task_episodes={"observe_and_pick_up": 40}).episodes_of("observe_and_pick_up") == 40
+    assert QuickstartOptions(out="x", task_scale={}).episodes_of("observe_and_pick_up") == 200  # {} = episodes everywhere
+    assert QuickstartOptions(out="x", episodes=2, task_scale={"pick_place": 0.1}).episodes_of("pick_place") == 2
+    with pytest.raises(ConfigError, match="task_scale"):
+        QuickstartOptions(out="x", task_scale={"pick_place": 0.0})
 
 
 def test_episodes_flag_parses_per_task_counts():
@@ -70,8 +76,9 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
 
     store = EpisodeStore(tmp_path / "qs" / "data")
     per_task = [store.info(i).task for i in store.episode_indices()]
-    assert per_task.count("observe_and_pick_up") == 3 and per_task.count("pick_place") == 4  # the per-task count
-    assert res["tasks"]["pick_place"]["demonstrations"] == 4 and res["tasks"]["observe_and_pick_up"]["demonstrations"] == 3
+    # pick_place: its exception; observe_and_pick_up: episodes x its default scale (DEFAULT_TASK_SCALE, 3)
+    assert per_task.count("observe_and_pick_up") == 9 and per_task.count("pick_place") == 4
+    assert res["tasks"]["pick_place"]["demonstrations"] == 4 and res["tasks"]["observe_and_pick_up"]["demonstrations"] == 9
     for t in res["tasks"].values():
         assert set(t["success"]) == {"himem", "no_memory", "no_stage2", "dense_history"}
         assert all(0.0 <= v <= 1.0 for v in t["success"].values()) and t["episodes"] == 1

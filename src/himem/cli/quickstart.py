@@ -18,7 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"comma list from {', '.join(VARIANTS)}")
     p.add_argument("--episodes", default=None, metavar="N[,TASK=N...]",
                    help="demonstrations per task, with optional per-task exceptions, e.g. 200,pick_place=800 "
-                        "(default: QuickstartOptions, 200; --full 200)")
+                        "(default 200; tasks without an exception collect N times their scale in "
+                        "himem.quickstart.run.DEFAULT_TASK_SCALE: observe_and_pick_up 3x)")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task and variant (default: QuickstartOptions; --full 100)")
     p.add_argument("--videos", type=int, default=2, help="mp4 rollouts per task and variant")
     p.add_argument("--cue-swap-layouts", type=int, default=8,

@@ -28,6 +28,11 @@ DEFAULT_TASKS = ("observe_and_pick_up", "put_back_block", "press_button", "pick_
 # Stage-III variants (see himem.quickstart.ablations); all share data, Stage I and step budgets.
 VARIANTS = ("himem", "no_memory", "no_stage2", "dense_history")
 DEFAULT_VARIANTS = ("himem", "no_memory")
+# Demonstrations per task as a multiple of QuickstartOptions.episodes. observe_and_pick_up's choice ("the block that
+# matches the one shown on the pedestal") is learned from its layouts: with 200 the grounding warmup reached 1.00 on
+# its training frames and 0.58 on held-out ones, with 600 0.88, and the task went from 73% to 93% (docs/stage3.md
+# "Tenth session").
+DEFAULT_TASK_SCALE: dict[str, float] = {"observe_and_pick_up": 3.0}
 
 # The quickstart's compute budget per preset (aimed at 30 min on 2 CPU cores; with the chained pixel encoder the
 # default run took 35.2 min, and a budget cut to 30 min lost the grounding: docs/stage3.md "Eighth session"; freezing
@@ -56,6 +61,8 @@ class QuickstartOptions:
     variants: tuple[str, ...] = DEFAULT_VARIANTS  # stage-3 variants to train and evaluate
     episodes: int = 200  # demonstrations per task (collected with execution noise: himem collect --noise)
     task_episodes: dict[str, int] = field(default_factory=dict)  # per-task exceptions to `episodes`, e.g. {"pick_place": 800}
+    task_scale: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_TASK_SCALE))  # tasks without an exception
+    #                                         collect round(episodes * scale) demonstrations ({} = `episodes` for every task)
     eval_episodes: int = 30  # closed-loop evaluation episodes per task and variant
     videos: int = 2  # mp4 rollouts per task and variant
     cue_swap_layouts: int = 8  # layouts of the cue-swap test per memory task and variant (himem.eval.cue_swap); 0 = off
@@ -87,10 +94,15 @@ class QuickstartOptions:
                                   f"tasks: {', '.join(self.tasks)}")
             if int(n) < 2:
                 raise ConfigError(f"--episodes {t}={n}: expected >= 2 demonstrations")
+        for t, x in self.task_scale.items():
+            if not x > 0:
+                raise ConfigError(f"QuickstartOptions.task_scale[{t!r}]: expected > 0 (a multiple of episodes), got {x}")
 
     def episodes_of(self, task: str) -> int:
-        """Demonstrations collected for ``task``."""
-        return int(self.task_episodes.get(task, self.episodes))
+        """Demonstrations collected for ``task``: its exception, else ``episodes`` times its scale (at least 2)."""
+        if task in self.task_episodes:
+            return int(self.task_episodes[task])
+        return max(2, round(self.episodes * self.task_scale.get(task, 1.0)))
 
 
 def _say(msg: str) -> None:
@@ -371,7 +383,8 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
         results["tasks"][task] = t
     media["Memory-write timelines"] = _memory_timelines(p, evals)
     media["Skill segmentation"] = sorted(str(x) for x in (p.out / "plots").glob("segments_*.png"))
-    demos = f"{opts.episodes} demonstrations" + "".join(f", {t} {n}" for t, n in opts.task_episodes.items())
+    demos = f"{opts.episodes} demonstrations" + "".join(f", {t} {opts.episodes_of(t)}" for t in opts.tasks
+                                                         if opts.episodes_of(t) != opts.episodes)
     notes = [(f"{len(opts.tasks)} tasks x {demos}; {opts.eval_episodes} evaluation episodes per task and variant "
               "on seeds disjoint from the demonstrations.")]
     p.record_wall()
