@@ -107,8 +107,11 @@ def test_within_by_task_splits_the_items_by_their_episodes_task(store):
     assert ds.tasks == ["pick_named"] * 16
     ds.tasks = ["a"] * 6 + ["b"] * 10  # as if the first 3 episodes were of another task
     model = GroundingModel(ObservationEncoder(cfg.policy, 2, 5, 16), 3)
-    close = (distances(model, ds) < 0.2).float()
-    by = within_by_task(model, ds, radius=0.2)
+    d = distances(model, ds)
+    r = float(d.median())  # about half the items inside: a mix-up of the groups changes their shares
+    close = (d < r).float()
+    assert 0 < close.sum() < len(close)
+    by = within_by_task(model, ds, radius=r)
     assert set(by) == {"a", "b"}
     assert by["a"] == pytest.approx(float(close[:6].mean())) and by["b"] == pytest.approx(float(close[6:].mean()))
 
