@@ -30,8 +30,8 @@ VARIANTS = ("himem", "no_memory", "no_stage2", "dense_history")
 DEFAULT_VARIANTS = ("himem", "no_memory")
 # Demonstrations per task as a multiple of QuickstartOptions.episodes. observe_and_pick_up's choice ("the block that
 # matches the one shown on the pedestal") is learned from its layouts: with 200 the grounding warmup reached 1.00 on
-# its training frames and 0.58 on held-out ones, with 600 0.88, and the task went from 73% to 93% (docs/stage3.md
-# "Tenth session").
+# its training frames and 0.58 on held-out ones, with 600 0.88, and the task went from 70% to 92% (3 Stage III seeds).
+# put_back_block fell from 63% to 41% over the same seeds, so the M(1) mean is unchanged (docs/stage3.md "Tenth session").
 DEFAULT_TASK_SCALE: dict[str, float] = {"observe_and_pick_up": 3.0}
 
 # The quickstart's compute budget per preset (aimed at 30 min on 2 CPU cores; with the chained pixel encoder the
