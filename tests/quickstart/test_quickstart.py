@@ -188,7 +188,7 @@ def test_report_links_are_relative_to_the_report(tmp_path, monkeypatch):
 def test_user_overrides_beat_the_quickstart_budget(tmp_path):
     from himem.quickstart.run import PRESET_OVERRIDES, Pipeline
 
-    assert "train3.steps=1600" in PRESET_OVERRIDES["cpu"]
+    assert "train3.steps=2400" in PRESET_OVERRIDES["cpu"]
     p = Pipeline(QuickstartOptions(out=tmp_path / "q", preset="cpu", overrides=["train3.steps=5"]))
     assert p.cfg.train3.steps == 5 and p.cfg.data.image_size == 32 and p.cfg.data.store == str(tmp_path / "q" / "data")
 
