@@ -131,9 +131,9 @@ def main() -> None:
     for case in ("release (stage 0)", "lift (stage 2)"):
         r = [x for x in ex if x["case"] == case]
         if r:
-            m = lambda k, i: float(np.mean([x[k][i] for x in r]))  # noqa: E731
-            print(f"{case:18s} {len(r):3d} {m('expert', 3):12.2f} {m('policy', 3):12.2f} {m('policy', 2):10.3f} "
-                  f"{m('button_flipped', 3):13.2f} {m('button_flipped', 2):11.3f}")
+            mean = {k: np.mean([x[k] for x in r], axis=0) for k in ("expert", "policy", "button_flipped")}  # (A,) each
+            print(f"{case:18s} {len(r):3d} {mean['expert'][3]:12.2f} {mean['policy'][3]:12.2f} {mean['policy'][2]:10.3f} "
+                  f"{mean['button_flipped'][3]:13.2f} {mean['button_flipped'][2]:11.3f}")
 
     cl = closed_loop_probe(pol, env, a.episodes)
     low = [r for r in cl if r.get("step") is not None]
