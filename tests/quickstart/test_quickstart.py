@@ -47,6 +47,9 @@ def test_options_validate():
     assert QuickstartOptions(out="x", episodes=2, task_scale={"pick_place": 0.1}).episodes_of("pick_place") == 2
     with pytest.raises(ConfigError, match="task_scale"):
         QuickstartOptions(out="x", task_scale={"pick_place": 0.0})
+    with pytest.raises(ConfigError, match="did you mean 'observe_and_pick_up'"):
+        QuickstartOptions(out="x", task_scale={"observe_and_pickup": 3.0})  # a typo is not silently ignored
+    assert QuickstartOptions(out="x", tasks=("pick_place",)).episodes_of("pick_place") == 200  # the default's other keys are fine
 
 
 def test_episodes_flag_parses_per_task_counts():

@@ -96,6 +96,13 @@ class QuickstartOptions:
             if int(n) < 2:
                 raise ConfigError(f"--episodes {t}={n}: expected >= 2 demonstrations")
         for t, x in self.task_scale.items():
+            from himem.envs.memsuite.tasks import task_names
+
+            if t not in task_names():  # a scale of a task the run does not collect is fine; of no task at all, a typo
+                from himem.config.base import closest
+
+                raise ConfigError(f"QuickstartOptions.task_scale: {t!r} is not a suite task{closest(t, task_names())}; "
+                                  f"tasks: {', '.join(task_names())}")
             if not x > 0:
                 raise ConfigError(f"QuickstartOptions.task_scale[{t!r}]: expected > 0 (a multiple of episodes), got {x}")
 
