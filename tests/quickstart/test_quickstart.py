@@ -99,6 +99,12 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
     run_quickstart(opts)
     again = json.loads((tmp_path / "qs" / "results.json").read_text())
     assert again["tasks"] == res["tasks"]
+    # resumed with a larger count, the collection is not redone: the results report the store's demonstrations
+    import dataclasses
+
+    run_quickstart(dataclasses.replace(opts, episodes=5))
+    bigger = json.loads((tmp_path / "qs" / "results.json").read_text())
+    assert bigger["tasks"]["observe_and_pick_up"]["demonstrations"] == 9 and bigger["quickstart"]["episodes"] == 5
 
 
 class _FakeJob:

@@ -113,6 +113,18 @@ class QuickstartOptions:
         return max(2, round(self.episodes * self.task_scale.get(task, 1.0)))
 
 
+def _demonstrations_by_task(store_root: Path) -> dict[str, int]:
+    """{task: episodes of it in the store} (from the episodes' attributes; no frames are read)."""
+    from himem.data.store import EpisodeStore
+
+    store = EpisodeStore(store_root)
+    counts: dict[str, int] = {}
+    for i in store.episode_indices():
+        t = store.info(i).task
+        counts[t] = counts.get(t, 0) + 1
+    return counts
+
+
 def _say(msg: str) -> None:
     print(f"[quickstart {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
@@ -377,8 +389,9 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
                                "quickstart": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(opts).items()},
                                "step_seconds": p.timings}
     media: dict[str, list[str]] = {"Rollout videos": [], "Memory-write timelines": [], "Skill segmentation": []}
+    demos_in_store = _demonstrations_by_task(p.data)  # what was trained on (a resumed run keeps its old store)
     for task, per in evals.items():
-        t = {"memory": TASKS[task]["memory"], "episodes": opts.eval_episodes, "demonstrations": opts.episodes_of(task),
+        t = {"memory": TASKS[task]["memory"], "episodes": opts.eval_episodes, "demonstrations": demos_in_store.get(task, 0),
              "success": {}, "ci95": {}, "mean_length": {}, "latency_ms": {}}
         for v, r in per.items():
             t["success"][v] = r["success_rate"]
@@ -391,8 +404,8 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
         results["tasks"][task] = t
     media["Memory-write timelines"] = _memory_timelines(p, evals)
     media["Skill segmentation"] = sorted(str(x) for x in (p.out / "plots").glob("segments_*.png"))
-    demos = f"{opts.episodes} demonstrations" + "".join(f", {t} {opts.episodes_of(t)}" for t in opts.tasks
-                                                         if opts.episodes_of(t) != opts.episodes)
+    demos = f"{opts.episodes} demonstrations" + "".join(f", {t} {demos_in_store.get(t, 0)}" for t in opts.tasks
+                                                         if demos_in_store.get(t, 0) != opts.episodes)
     notes = [(f"{len(opts.tasks)} tasks x {demos}; {opts.eval_episodes} evaluation episodes per task and variant "
               "on seeds disjoint from the demonstrations.")]
     p.record_wall()
