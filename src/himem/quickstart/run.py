@@ -38,7 +38,7 @@ DEFAULT_TASK_SCALE: dict[str, float] = {"observe_and_pick_up": 3.0}
 # default run took 35.2 min, and a budget cut to 30 min lost the grounding: docs/stage3.md "Eighth session"; freezing
 # and caching the first two conv stages in Stage III took it to 25.4 min at 1200 Stage III steps, and 1600 steps gave
 # 80 / 43 / 23 / 83% against 70 / 30 / 3 / 80% on the same Stage II: "Ninth session"; 2400 gave put_back_block +13
-# points on each of two Stage III seeds on run N's Stage II, 30 -> 43% and 57 -> 70%: "Eleventh session"), applied before the user's
+# points on each of three Stage III seeds on run N's Stage II, 30/57/37 -> 43/70/50%: "Eleventh session"), applied before the user's
 # overrides (which win). Measured with denormals flushed (see Pipeline.__init__), 2 cores, 200 noisy demonstrations
 # per task: Stage I ~17 it/s (B=32), Stage II pretraining ~6 it/s (B=32), Stage III ~3.3 it/s teacher-forced and
 # ~2.4 it/s after warmup (himem; no_memory ~3.7 it/s), B=8 whole episodes in length-grouped, trimmed batches.
