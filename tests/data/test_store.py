@@ -117,6 +117,15 @@ def _slow_writer(root):
     s.append(ep)
 
 
+def test_task_counts_per_finished_episode(tmp_path):
+    s = _store(tmp_path)
+    assert s.task_counts() == {}
+    for k, task in enumerate(["a", "b", "a"]):
+        s.append(_ep(seed=k, task=task))
+    (s.root / "episodes" / ".tmp-unfinished").mkdir()  # a killed writer's leftover is not an episode
+    assert s.task_counts() == {"a": 2, "b": 1}
+
+
 def test_killed_append_is_never_visible(tmp_path):
     s = _store(tmp_path)
     s.append(_ep())

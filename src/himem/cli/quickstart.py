@@ -10,7 +10,9 @@ CONFIG_OVERRIDES = True
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from himem.quickstart.run import DEFAULT_TASKS, DEFAULT_VARIANTS, VARIANTS
+    from himem.quickstart.run import DEFAULT_TASK_SCALE, DEFAULT_TASKS, DEFAULT_VARIANTS, VARIANTS
+
+    scales = ", ".join(f"{t} {x:g}x" for t, x in DEFAULT_TASK_SCALE.items()) or "none"
 
     p.add_argument("--out", default="runs/quickstart", help="output directory (re-run the same command to resume)")
     p.add_argument("--preset", default="cpu", help="config preset (default: cpu)")
@@ -19,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", default=None, metavar="N[,TASK=N...]",
                    help="demonstrations per task, with optional per-task exceptions, e.g. 200,pick_place=800 "
                         "(default 200; tasks without an exception collect N times their scale in "
-                        "himem.quickstart.run.DEFAULT_TASK_SCALE: observe_and_pick_up 3x)")
+                        f"himem.quickstart.run.DEFAULT_TASK_SCALE: {scales})")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task and variant (default: QuickstartOptions; --full 100)")
     p.add_argument("--videos", type=int, default=2, help="mp4 rollouts per task and variant")
     p.add_argument("--cue-swap-layouts", type=int, default=8,

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections import Counter
 
 from himem.data.store import EpisodeStore
 
@@ -26,7 +25,7 @@ def main(args: argparse.Namespace) -> int:
             "store": str(s.root), "episodes": len(idx), "steps": int(sum(lengths)),
             "mean_length": (sum(lengths) / len(lengths)) if lengths else 0.0,
             "cameras": s.cameras, "proprio_dim": s.proprio_dim, "action_dim": s.action_dim,
-            "tasks": dict(Counter(x.task for x in infos)), "fingerprint": s.fingerprint(),
+            "tasks": s.task_counts(), "fingerprint": s.fingerprint(),
         }
         print(json.dumps(summary, indent=2))
         return 0

@@ -21,6 +21,7 @@ import json
 import os
 import shutil
 import uuid
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -156,6 +157,10 @@ class EpisodeStore:
 
     def __len__(self) -> int:
         return len(self.episode_indices())
+
+    def task_counts(self) -> dict[str, int]:
+        """{task: number of finished episodes of it} (from the episodes' attributes; no arrays are read)."""
+        return dict(Counter(self.info(i).task for i in self.episode_indices()))
 
     def fingerprint(self) -> str:
         """A hash of every episode's content hash: changes whenever episodes are added or altered."""

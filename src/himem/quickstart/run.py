@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from himem.config import HiMemConfig, apply_overrides, get_preset, to_dict
-from himem.data.store import atomic_write_text
+from himem.data.store import EpisodeStore, atomic_write_text
 from himem.errors import ConfigError
 from himem.workers import watch_parent
 
@@ -95,14 +95,15 @@ class QuickstartOptions:
                                   f"tasks: {', '.join(self.tasks)}")
             if int(n) < 2:
                 raise ConfigError(f"--episodes {t}={n}: expected >= 2 demonstrations")
-        for t, x in self.task_scale.items():
-            from himem.envs.memsuite.tasks import task_names
+        from himem.envs.memsuite.tasks import task_names
 
-            if t not in task_names():  # a scale of a task the run does not collect is fine; of no task at all, a typo
+        suite = task_names()
+        for t, x in self.task_scale.items():
+            if t not in suite:  # a scale of a task the run does not collect is fine; of no task at all, a typo
                 from himem.config.base import closest
 
-                raise ConfigError(f"QuickstartOptions.task_scale: {t!r} is not a suite task{closest(t, task_names())}; "
-                                  f"tasks: {', '.join(task_names())}")
+                raise ConfigError(f"QuickstartOptions.task_scale: {t!r} is not a suite task{closest(t, suite)}; "
+                                  f"tasks: {', '.join(suite)}")
             if not x > 0:
                 raise ConfigError(f"QuickstartOptions.task_scale[{t!r}]: expected > 0 (a multiple of episodes), got {x}")
 
@@ -111,18 +112,6 @@ class QuickstartOptions:
         if task in self.task_episodes:
             return int(self.task_episodes[task])
         return max(2, round(self.episodes * self.task_scale.get(task, 1.0)))
-
-
-def _demonstrations_by_task(store_root: Path) -> dict[str, int]:
-    """{task: episodes of it in the store} (from the episodes' attributes; no frames are read)."""
-    from himem.data.store import EpisodeStore
-
-    store = EpisodeStore(store_root)
-    counts: dict[str, int] = {}
-    for i in store.episode_indices():
-        t = store.info(i).task
-        counts[t] = counts.get(t, 0) + 1
-    return counts
 
 
 def _say(msg: str) -> None:
@@ -389,7 +378,7 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
                                "quickstart": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(opts).items()},
                                "step_seconds": p.timings}
     media: dict[str, list[str]] = {"Rollout videos": [], "Memory-write timelines": [], "Skill segmentation": []}
-    demos_in_store = _demonstrations_by_task(p.data)  # what was trained on (a resumed run keeps its old store)
+    demos_in_store = EpisodeStore(p.data).task_counts()  # what was trained on (a resumed run keeps its old store)
     for task, per in evals.items():
         t = {"memory": TASKS[task]["memory"], "episodes": opts.eval_episodes, "demonstrations": demos_in_store.get(task, 0),
              "success": {}, "ci95": {}, "mean_length": {}, "latency_ms": {}}
