@@ -1,10 +1,11 @@
 """Scripted experts of the memory suite: read the simulator state, act through the Policy protocol.
 
 Every motion primitive is a speed-limited feedback controller: from offset ``d`` to its target it moves
-``d / ceil(|d| / SPEED)`` (equal steps of at most 5 cm that land exactly), and ends once within a tolerance (``COARSE_TOL``
-for a waypoint such as the hover point above a block, ``GRIP_TOL`` for the descent to a grasp or a release,
-``FINE_TOL`` where precision matters more: a press, the return home). So the action depends only on where the gripper is
-relative to its target, never on how long the primitive has run, and the expert recovers from wherever a
+``d / ceil(|d| / SPEED)`` (equal steps of at most 5 cm that land exactly), and ends once within a tolerance
+(``COARSE_TOL`` for a waypoint such as the hover point above a block, ``GRIP_TOL`` for the descent to a grasp,
+``RELEASE_TOL`` for the descent to a release, ``FINE_TOL`` where precision matters more: a press, the return home).
+So the action depends only on where the gripper is relative to its target, never on how long the primitive has
+run, and the expert recovers from wherever a
 disturbance leaves it (``himem collect --noise`` relies on this, see ``himem.cli.collect.record_episode``).
 Two episodes that differ only in the cue act identically up to the first action that uses the cue. The
 expert holds still (zero motion, unchanged grip) whenever the status lamp is red, and reads the cue from
@@ -35,6 +36,10 @@ COARSE_TOL = 0.015  # a move to a waypoint (hover above a target, lift, retreat)
 GRIP_TOL = 0.01  # the descent before a grasp or a release: done within 1 cm (the world grasps within 2.2 cm and counts a
 #                  block on a spot within 2 cm). At 5 mm a learned policy that hovered 5-10 mm off never saw the gripper
 #                  switch there and kept it closed until the time ran out (put_back_block, 32 px frames)
+RELEASE_TOL = 0.015  # the descent before a release: done within 1.5 cm (a block counts on a spot within 2 cm). At 1 cm
+#                  the noisy demonstrations released at most 0.71 cm off their target (90% within 0.30 cm), and a
+#                  learned policy that came down 1.1 cm off the mat never saw a release there: it held the block
+#                  until the time ran out (put_back_block, docs/stage3.md "Twelfth session")
 
 
 class ScriptedExpert:
@@ -133,7 +138,7 @@ class ScriptedExpert:
     def place(self, arm: int, xy, z: float):
         self.phase("carry")
         yield from self.move(arm, (xy[0], xy[1], HOVER), TRANSIT, close=True, tol=COARSE_TOL)
-        yield from self.move(arm, (xy[0], xy[1], z), VERT, close=True, tol=GRIP_TOL)
+        yield from self.move(arm, (xy[0], xy[1], z), VERT, close=True, tol=RELEASE_TOL)
         self.phase("release")
         yield from self.grip(arm, False, 2)
         yield from self.wait()  # e.g. feedback after a trial, then the delay (a home request is not waited for here)
