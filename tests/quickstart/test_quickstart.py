@@ -210,3 +210,34 @@ def test_full_runs_every_single_arm_task():
     tasks = full_tasks()
     assert "swap_blocks_bimanual" not in tasks and "pick_place" in tasks and "observe_and_pick_up" in tasks
     assert set(tasks) == {t for t, s in TASKS.items() if s["arms"] == 1} and len(tasks) == len(TASKS) - 1
+
+
+def test_budget_scale_multiplies_every_stage_and_overrides_still_win(tmp_path):
+    from himem.quickstart.run import BUDGET_STEPS, Pipeline
+
+    def steps(cfg):
+        return {k: getattr(getattr(cfg, k.split(".")[0]), k.split(".")[1]) for k in BUDGET_STEPS}
+
+    base = steps(Pipeline(QuickstartOptions(out=tmp_path / "a", preset="cpu")).cfg)
+    assert base["train3.steps"] == 2400 and base["policy.ground_steps"] > 0 and all(n > 0 for n in base.values())
+    p = Pipeline(QuickstartOptions(out=tmp_path / "b", preset="cpu", budget_scale=2.5, overrides=["train2.steps=7"]))
+    got = steps(p.cfg)
+    assert got == {k: (7 if k == "train2.steps" else round(n * 2.5)) for k, n in base.items()}, got
+    assert p.cfg.train3.batch_size == 8 and p.cfg.data.image_size == 32  # only step counts change
+    with pytest.raises(ConfigError, match="--budget-scale"):
+        QuickstartOptions(out="x", budget_scale=0.0)
+
+
+def test_full_scales_the_budget_by_its_tasks(tmp_path, monkeypatch):
+    """--full trains 10 tasks in one store: with the default's steps each task would get 40% of its updates."""
+    import himem.quickstart.run as qrun
+    from himem.cli.main import main as cli_main
+
+    seen = []
+    monkeypatch.setattr(qrun, "run_quickstart", lambda opts: seen.append(opts) or tmp_path / "report.md")
+    assert cli_main(["quickstart", "--full", "--out", str(tmp_path / "f")]) == 0
+    assert cli_main(["quickstart", "--full", "--budget-scale", "1", "--out", str(tmp_path / "g")]) == 0
+    assert cli_main(["quickstart", "--out", str(tmp_path / "h")]) == 0
+    full, one, default = seen
+    assert full.budget_scale == len(full.tasks) / 4 == 2.5 and full.eval_episodes == 100
+    assert one.budget_scale == 1.0 and default.budget_scale == 1.0 and len(default.tasks) == 4

@@ -29,7 +29,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
     p.add_argument("--parallel-variants", type=int, default=2,
                    help="Stage III variants trained at once, each in its own process (1 = one after the other)")
-    p.add_argument("--full", action="store_true", help="every task and every ablation, 100 evaluation episodes (hours on a CPU)")
+    p.add_argument("--full", action="store_true",
+                   help="every single-arm task and every ablation, 100 evaluation episodes, training steps scaled by the "
+                        "number of tasks over the default's (--budget-scale); hours on a CPU")
+    p.add_argument("--budget-scale", type=float, default=None,
+                   help="multiply the preset's training steps of every stage (default 1; --full: tasks / "
+                        f"{len(DEFAULT_TASKS)}); explicit KEY=VALUE step overrides still win")
     p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
 
 
@@ -61,7 +66,7 @@ def full_tasks() -> tuple[str, ...]:
 
 
 def main(args: argparse.Namespace) -> int:
-    from himem.quickstart.run import VARIANTS, QuickstartOptions, run_quickstart
+    from himem.quickstart.run import DEFAULT_TASKS, VARIANTS, QuickstartOptions, run_quickstart
 
     if args.full:
         tasks = full_tasks()
@@ -77,9 +82,10 @@ def main(args: argparse.Namespace) -> int:
         counts["task_episodes"] = per_task
     if args.eval_episodes or args.full:
         counts["eval_episodes"] = args.eval_episodes or 100
+    scale = args.budget_scale if args.budget_scale is not None else (len(tasks) / len(DEFAULT_TASKS) if args.full else 1.0)
     opts = QuickstartOptions(
         out=Path(args.out), preset=args.preset, tasks=tasks, variants=variants, videos=args.videos, workers=args.workers,
-        parallel_variants=args.parallel_variants,
+        parallel_variants=args.parallel_variants, budget_scale=scale,
         cue_swap_layouts=args.cue_swap_layouts,
         overrides=list(args.overrides) + list(getattr(args, "extra_overrides", [])), **counts,
     )

@@ -54,6 +54,23 @@ PRESET_OVERRIDES: dict[str, list[str]] = {
 }
 
 
+# The optimizer-step counts that QuickstartOptions.budget_scale multiplies (section.field of HiMemConfig).
+BUDGET_STEPS = ("train1.steps", "skills.steps", "policy.ground_steps", "train2.steps", "train3.steps",
+                "memory.teacher_warmup_steps")
+
+
+def scaled_budget(cfg: HiMemConfig, scale: float) -> list[str]:
+    """Overrides that multiply ``cfg``'s BUDGET_STEPS by ``scale`` (rounded; a step count >= 1 stays >= 1, 0 stays 0)."""
+    if scale == 1.0:
+        return []
+    out = []
+    for key in BUDGET_STEPS:
+        section, name = key.split(".")
+        n = getattr(getattr(cfg, section), name)
+        out.append(f"{key}={max(1, round(n * scale)) if n > 0 else 0}")
+    return out
+
+
 @dataclass
 class QuickstartOptions:
     out: Path  # output directory
@@ -71,6 +88,9 @@ class QuickstartOptions:
     parallel_variants: int = 2  # Stage III variants trained at once, each in its own process with cores / n threads
     #                             (small convs gain little from a second thread: see the timing note in Pipeline.stage3)
     overrides: list[str] = field(default_factory=list)  # extra config overrides (key=value)
+    budget_scale: float = 1.0  # multiplies the preset's optimizer steps (BUDGET_STEPS: every stage, the grounding and the
+    #                            teacher-forced warmups) before `overrides`, which win; --full sets it to the number of
+    #                            tasks over the default's 4, so that every task gets the updates it gets in the default run
     progress: bool = True
 
     def __post_init__(self):
@@ -83,6 +103,8 @@ class QuickstartOptions:
             raise ConfigError("--variants must include himem and no_memory (the report compares them)")
         if self.cue_swap_layouts < 0:
             raise ConfigError(f"--cue-swap-layouts must be >= 0 (0 = off), got {self.cue_swap_layouts}")
+        if not self.budget_scale > 0:
+            raise ConfigError(f"--budget-scale must be > 0 (a multiple of the preset's training steps), got {self.budget_scale}")
         if self.parallel_variants < 1:
             raise ConfigError(f"--parallel-variants must be >= 1, got {self.parallel_variants}")
         if self.episodes < 2 or self.eval_episodes < 1:
@@ -136,9 +158,8 @@ class Pipeline:
         self._wall_file = self.done / "wall_seconds"
         self._wall_base = float(self._wall_file.read_text()) if self._wall_file.exists() else 0.0
         self._t0 = time.time()
-        cfg = get_preset(opts.preset)
-        budget = PRESET_OVERRIDES.get(opts.preset, [])
-        self.cfg: HiMemConfig = apply_overrides(cfg, [f"data.store={self.data}", *budget, *opts.overrides])
+        cfg = apply_overrides(get_preset(opts.preset), [f"data.store={self.data}", *PRESET_OVERRIDES.get(opts.preset, [])])
+        self.cfg: HiMemConfig = apply_overrides(cfg, [*scaled_budget(cfg, opts.budget_scale), *opts.overrides])
         self.image_size = self.cfg.data.image_size  # frames are rendered at the size the models train on
 
     def wall_seconds(self) -> float:
