@@ -92,6 +92,8 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
     assert all(c["layouts"] == 1 and 0 < c["cue_blind_bound"] <= 1 / 3 for c in cs.values())
     text = report.read_text()
     assert "cue swap" in text
+    cfg = res["config"]
+    assert f"Stage III {cfg['train3']['steps']} ({cfg['memory']['teacher_warmup_steps']} teacher-forced); budget scale 1." in text
     assert "| observe_and_pick_up | M1 |" in text and (tmp_path / "qs" / "plots" / "success.png").exists()
     assert list((tmp_path / "qs" / "videos").rglob("*.mp4"))
     assert (tmp_path / "qs" / "run_no_stage2" / "stage3").exists() and (tmp_path / "qs" / "run" / "stage3_no_memory").exists()

@@ -106,6 +106,19 @@ def _relative(p: Path, out_dir: Path) -> Path:
         return p
 
 
+def training_steps_line(results: dict[str, Any]) -> str:
+    """One line of the optimizer steps each stage trained (from the results' config) and the quickstart's budget scale."""
+    c = results["config"]
+
+    def get(section: str, name: str) -> Any:
+        return c.get(section, {}).get(name, "?")
+
+    scale = results.get("quickstart", {}).get("budget_scale", 1.0)
+    return (f"Training steps: Stage I {get('train1', 'steps')}, skill discovery {get('skills', 'steps')}, grounding warmup "
+            f"{get('policy', 'ground_steps')}, Stage II {get('train2', 'steps')}, Stage III {get('train3', 'steps')} "
+            f"({get('memory', 'teacher_warmup_steps')} teacher-forced); budget scale {scale:g}.")
+
+
 def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[str]] | None = None, notes: list[str] | None = None) -> Path:
     """Write ``results.json`` and ``report.md`` (+ plots) into ``out_dir``; returns the report path."""
     out_dir = Path(out_dir)
@@ -113,6 +126,7 @@ def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[s
     plot = plot_success(results, out_dir / "plots" / "success.png")
     lines = ["# HiMem-WAM quickstart report", ""]
     lines += [f"Wall time: {results['wall_seconds'] / 60:.1f} min. Config preset: `{results['config'].get('preset', '?')}`.", ""]
+    lines += [training_steps_line(results), ""]
     lines += ["## Closed-loop success", "", results_table(results), "", f"![success per task and method]({plot.relative_to(out_dir)})", ""]
     cs = cue_swap_table(results)
     if cs:
