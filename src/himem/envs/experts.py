@@ -5,8 +5,8 @@ Every motion primitive is a speed-limited feedback controller: from offset ``d``
 (``COARSE_TOL`` for a waypoint such as the hover point above a block, ``GRIP_TOL`` for the descent to a grasp,
 ``RELEASE_TOL`` for the descent to a release, ``FINE_TOL`` where precision matters more: a press, the return home).
 So the action depends only on where the gripper is relative to its target, never on how long the primitive has
-run, and the expert recovers from wherever a
-disturbance leaves it (``himem collect --noise`` relies on this, see ``himem.cli.collect.record_episode``).
+run, and the expert recovers from wherever a disturbance leaves it (``himem collect --noise`` relies on this, see
+``himem.cli.collect.record_episode``).
 Two episodes that differ only in the cue act identically up to the first action that uses the cue. The
 expert holds still (zero motion, unchanged grip) whenever the status lamp is red, and reads the cue from
 the simulator only at the step that needs it.
@@ -31,10 +31,10 @@ PHASE_NAMES = ["observe", "wait", "reach", "grasp", "lift", "carry", "release", 
 HOVER = 0.12
 TRANSIT, VERT = 20, 8  # step caps of a transit / a vertical move (undisturbed, reached after ceil(distance / SPEED))
 SPEED = 0.05  # m per step of a move primitive
-FINE_TOL = 0.005  # a move that must end precisely (descend to grasp, release, press, home): done within 5 mm
+FINE_TOL = 0.005  # a move that must end precisely (a press, the return home): done within 5 mm
 COARSE_TOL = 0.015  # a move to a waypoint (hover above a target, lift, retreat): done within 1.5 cm
-GRIP_TOL = 0.01  # the descent before a grasp or a release: done within 1 cm (the world grasps within 2.2 cm and counts a
-#                  block on a spot within 2 cm). At 5 mm a learned policy that hovered 5-10 mm off never saw the gripper
+GRIP_TOL = 0.01  # the descent before a grasp: done within 1 cm (the world grasps within 2.2 cm). At 5 mm (then
+#                  also the release's tolerance) a learned policy that hovered 5-10 mm off never saw the gripper
 #                  switch there and kept it closed until the time ran out (put_back_block, 32 px frames)
 RELEASE_TOL = 0.015  # the descent before a release: done within 1.5 cm (a block counts on a spot within 2 cm). At 1 cm
 #                  the noisy demonstrations released at most 0.71 cm off their target (90% within 0.30 cm), and a
