@@ -107,6 +107,15 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
     run_quickstart(dataclasses.replace(opts, episodes=5))
     bigger = json.loads((tmp_path / "qs" / "results.json").read_text())
     assert bigger["tasks"]["observe_and_pick_up"]["demonstrations"] == 9 and bigger["quickstart"]["episodes"] == 5
+    # resumed as another experiment (a config field that changes training, or another task list): a named error
+    # before any step runs; a scheduling field (threads) may change
+    mtime = (tmp_path / "qs" / "results.json").stat().st_mtime
+    with pytest.raises(ConfigError, match=r"train3\.steps: \d+ -> 7.*new --out"):
+        run_quickstart(dataclasses.replace(opts, overrides=["train3.steps=7"]))
+    with pytest.raises(ConfigError, match=r"tasks: \['observe_and_pick_up', 'pick_place'\] -> \['pick_place'\]"):
+        run_quickstart(dataclasses.replace(opts, tasks=("pick_place",), task_episodes={}))
+    assert (tmp_path / "qs" / "results.json").stat().st_mtime == mtime
+    run_quickstart(dataclasses.replace(opts, overrides=["train3.threads=1"]))
 
 
 class _FakeJob:

@@ -136,6 +136,25 @@ class QuickstartOptions:
         return max(2, round(self.episodes * self.task_scale.get(task, 1.0)))
 
 
+# Config fields a resumed run may change: where the store lives (it follows --out) and how the work is scheduled.
+RESUME_EXEMPT = ("config.data.store", ".threads", ".workers", ".num_workers", ".device", ".save_every", ".log_every",
+                 ".keep_last")
+
+
+def _resume_exempt(key: str) -> bool:
+    return key in RESUME_EXEMPT or any(key.endswith(s) for s in RESUME_EXEMPT if s.startswith("."))
+
+
+def _dict_diff(a: Any, b: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """(dotted key, a's value, b's value) wherever two JSON trees differ (a missing key reads as <missing>)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _dict_diff(a.get(k, "<missing>"), b.get(k, "<missing>"), f"{prefix}.{k}" if prefix else k)
+        return out
+    return [] if a == b else [(prefix, a, b)]
+
+
 def _say(msg: str) -> None:
     print(f"[quickstart {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
@@ -161,6 +180,26 @@ class Pipeline:
         cfg = apply_overrides(get_preset(opts.preset), [f"data.store={self.data}", *PRESET_OVERRIDES.get(opts.preset, [])])
         self.cfg: HiMemConfig = apply_overrides(cfg, [*scaled_budget(cfg, opts.budget_scale), *opts.overrides])
         self.image_size = self.cfg.data.image_size  # frames are rendered at the size the models train on
+
+    def check_same_experiment(self) -> None:
+        """A re-run skips the finished steps, so it must be the experiment the first invocation started: its tasks
+        and its config (``.done/experiment.json``, written then), up to fields that do not change what is trained
+        (RESUME_EXEMPT). Anything else is a named error, before any step runs. Variants, evaluation settings and the
+        demonstration counts may change (the store is kept: results.json reports its counts)."""
+        now = json.loads(json.dumps({"tasks": list(self.o.tasks), "config": to_dict(self.cfg)}))
+        f = self.done / "experiment.json"
+        if not f.exists():
+            atomic_write_text(f, json.dumps(now, indent=2))
+            return
+        try:
+            before = json.loads(f.read_text())
+        except ValueError as e:
+            raise ConfigError(f"{f}: corrupt ({e}); delete it to accept the current options for this run") from None
+        diffs = [f"{k}: {a!r} -> {b!r}" for k, a, b in _dict_diff(before, now) if not _resume_exempt(k)]
+        if diffs:
+            raise ConfigError(f"--out {self.out} was started as another experiment ({'; '.join(diffs[:6])}"
+                              f"{f'; and {len(diffs) - 6} more' if len(diffs) > 6 else ''}). A re-run resumes the finished "
+                              f"steps, so use a new --out, or re-run with the first invocation's options (recorded in {f})")
 
     def wall_seconds(self) -> float:
         """Wall time of this run so far: earlier invocations (up to their last finished step) plus this one."""
@@ -387,6 +426,7 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
     from himem.quickstart.report import write_report
 
     p = Pipeline(opts)
+    p.check_same_experiment()
     p.collect()
     p.flow()
     p.stage1()
