@@ -224,15 +224,12 @@ def test_full_runs_every_single_arm_task():
 
 
 def test_budget_scale_multiplies_every_stage_and_overrides_still_win(tmp_path):
-    from himem.quickstart.run import BUDGET_STEPS, Pipeline
+    from himem.quickstart.run import Pipeline, budget_steps
 
-    def steps(cfg):
-        return {k: getattr(getattr(cfg, k.split(".")[0]), k.split(".")[1]) for k in BUDGET_STEPS}
-
-    base = steps(Pipeline(QuickstartOptions(out=tmp_path / "a", preset="cpu")).cfg)
+    base = budget_steps(Pipeline(QuickstartOptions(out=tmp_path / "a", preset="cpu")).cfg)
     assert base["train3.steps"] == 2400 and base["policy.ground_steps"] > 0 and all(n > 0 for n in base.values())
     p = Pipeline(QuickstartOptions(out=tmp_path / "b", preset="cpu", budget_scale=2.5, overrides=["train2.steps=7"]))
-    got = steps(p.cfg)
+    got = budget_steps(p.cfg)
     assert got == {k: (7 if k == "train2.steps" else round(n * 2.5)) for k, n in base.items()}, got
     assert p.cfg.train3.batch_size == 8 and p.cfg.data.image_size == 32  # only step counts change
     with pytest.raises(ConfigError, match="--budget-scale"):

@@ -59,16 +59,16 @@ BUDGET_STEPS = ("train1.steps", "skills.steps", "policy.ground_steps", "train2.s
                 "memory.teacher_warmup_steps")
 
 
+def budget_steps(cfg: HiMemConfig) -> dict[str, int]:
+    """{section.field: cfg's value} for every BUDGET_STEPS count."""
+    return {key: getattr(getattr(cfg, key.split(".")[0]), key.split(".")[1]) for key in BUDGET_STEPS}
+
+
 def scaled_budget(cfg: HiMemConfig, scale: float) -> list[str]:
     """Overrides that multiply ``cfg``'s BUDGET_STEPS by ``scale`` (rounded; a step count >= 1 stays >= 1, 0 stays 0)."""
     if scale == 1.0:
         return []
-    out = []
-    for key in BUDGET_STEPS:
-        section, name = key.split(".")
-        n = getattr(getattr(cfg, section), name)
-        out.append(f"{key}={max(1, round(n * scale)) if n > 0 else 0}")
-    return out
+    return [f"{key}={max(1, round(n * scale)) if n > 0 else 0}" for key, n in budget_steps(cfg).items()]
 
 
 @dataclass
@@ -136,13 +136,14 @@ class QuickstartOptions:
         return max(2, round(self.episodes * self.task_scale.get(task, 1.0)))
 
 
-# Config fields a resumed run may change: where the store lives (it follows --out) and how the work is scheduled.
-RESUME_EXEMPT = ("config.data.store", ".threads", ".workers", ".num_workers", ".device", ".save_every", ".log_every",
-                 ".keep_last")
+# Fields of .done/experiment.json a resumed run may change: where the store lives (it follows --out), and any field
+# named for how the work is scheduled rather than what is trained.
+RESUME_EXEMPT_KEYS = ("config.data.store",)
+RESUME_EXEMPT_SUFFIXES = (".threads", ".workers", ".num_workers", ".device", ".save_every", ".log_every", ".keep_last")
 
 
 def _resume_exempt(key: str) -> bool:
-    return key in RESUME_EXEMPT or any(key.endswith(s) for s in RESUME_EXEMPT if s.startswith("."))
+    return key in RESUME_EXEMPT_KEYS or key.endswith(RESUME_EXEMPT_SUFFIXES)
 
 
 def _dict_diff(a: Any, b: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
@@ -184,7 +185,7 @@ class Pipeline:
     def check_same_experiment(self) -> None:
         """A re-run skips the finished steps, so it must be the experiment the first invocation started: its tasks
         and its config (``.done/experiment.json``, written then), up to fields that do not change what is trained
-        (RESUME_EXEMPT). Anything else is a named error, before any step runs. Variants, evaluation settings and the
+        (RESUME_EXEMPT_KEYS, RESUME_EXEMPT_SUFFIXES). Anything else is a named error, before any step runs. Variants, evaluation settings and the
         demonstration counts may change (the store is kept: results.json reports its counts)."""
         now = json.loads(json.dumps({"tasks": list(self.o.tasks), "config": to_dict(self.cfg)}))
         f = self.done / "experiment.json"
