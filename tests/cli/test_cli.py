@@ -31,5 +31,5 @@ def test_store_info_and_check(tmp_path, capsys):
 
 
 def test_console_script_entry_point():
-    r = subprocess.run([sys.executable, "-m", "himem.cli.main", "--version"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "himem.cli.main", "--version"], capture_output=True, text=True, check=False)
     assert r.returncode == 0 and r.stdout.strip()

@@ -61,7 +61,7 @@ def test_collect_append_resumes_instead_of_storing_seeds_twice(tmp_path):
     from himem.cli.collect import collect, stored_seeds
 
     out = tmp_path / "store"
-    kw = dict(workers=1, append=True, progress=False, image_size=16, delay=2)
+    kw = {"workers": 1, "append": True, "progress": False, "image_size": 16, "delay": 2}
     collect("pick_place", 2, out, **kw)  # the part that got stored before the kill
     collect("press_button", 1, out, **kw)  # another task in the same store does not count
     s = collect("pick_place", 4, out, **kw)  # the re-run asks for the full count

@@ -83,7 +83,7 @@ def test_truncated_and_corrupt_episode_errors(tmp_path):
     s.append(_ep(T=40, seed=1))
     # corrupt: overwrite a compressed chunk of episode 0's front camera with garbage
     chunk_dir = s.root / "episodes" / "000000" / "images" / "front" / "c"
-    chunk = sorted(p for p in chunk_dir.rglob("*") if p.is_file())[0]
+    chunk = min(p for p in chunk_dir.rglob("*") if p.is_file())
     chunk.write_bytes(b"\x00garbage" * 10)
     s2 = EpisodeStore(s.root)
     with pytest.raises(DataError, match=r"episode 0 field 'images/front'.*corrupt"):

@@ -36,7 +36,7 @@ def test_broken_gl_stack_names_the_packages(tmp_path):
 
 
 def test_documented_apt_packages_agree():
-    make = re.search(r"^APT_PACKAGES := (.+)$", (ROOT / "Makefile").read_text(), re.M).group(1).split()
+    make = re.search(r"^APT_PACKAGES := (.+)$", (ROOT / "Makefile").read_text(), re.MULTILINE).group(1).split()
     readme = (ROOT / "README.md").read_text()
     for p in RENDER_APT_PACKAGES:
         assert p in make, f"Makefile APT_PACKAGES lacks {p}"

@@ -4,8 +4,7 @@ import pytest
 import torch
 
 from himem.config.policy import PolicyConfig
-from himem.errors import ConfigError
-from himem.errors import DataError
+from himem.errors import ConfigError, DataError
 from himem.models.encoder import ObservationEncoder, PixelQuery, SpatialQuery, palette_features
 
 COLOURS = {"red": (1.0, 0.1, 0.1), "green": (0.1, 1.0, 0.1), "blue": (0.1, 0.1, 1.0)}

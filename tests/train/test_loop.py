@@ -44,7 +44,7 @@ class DS(torch.utils.data.Dataset):
 
 
 def _cfg(**kw):
-    base = dict(steps=8, batch_size=8, warmup_steps=2, save_every=3, log_every=1, lr=0.05)
+    base = {"steps": 8, "batch_size": 8, "warmup_steps": 2, "save_every": 3, "log_every": 1, "lr": 0.05}
     base.update(kw)
     return TrainConfig(**base)
 
@@ -145,14 +145,14 @@ def test_torchrun_ddp_two_ranks_identical_weights(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
     r = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--rdzv-endpoint=127.0.0.1:0", "--rdzv-backend=c10d", str(script), str(tmp_path / "run"), str(Path(__file__).parent), "0"],
-        capture_output=True, text=True, env=env, timeout=240,
+        capture_output=True, text=True, env=env, timeout=240, check=False,
     )
     assert r.returncode == 0, r.stderr[-3000:]
-    line = [ln for ln in r.stdout.splitlines() if ln.startswith("WEIGHTS")][0]
+    line = next(ln for ln in r.stdout.splitlines() if ln.startswith("WEIGHTS"))
     w0, w1 = json.loads(line[len("WEIGHTS "):])
     assert w0 == w1
     # rank 0 wrote the checkpoint and it loads
-    state, config, _ = ckpt.load_checkpoint(tmp_path / "run")
+    _, config, _ = ckpt.load_checkpoint(tmp_path / "run")
     assert config["p"] == 1
     assert json.loads((ckpt.latest_checkpoint(tmp_path / "run") / "train_state.json").read_text())["world_size"] == 2
 

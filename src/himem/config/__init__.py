@@ -10,13 +10,11 @@ import copy
 import dataclasses
 from dataclasses import dataclass, field
 
-from himem.config import data as _data
 from himem.config import flow as _flow
 from himem.config import memory as _memory
 from himem.config import policy as _policy
 from himem.config import skills as _skills
 from himem.config import tokenizer as _tok
-from himem.config import train as _train
 from himem.config.base import apply_overrides, check, closest, from_dict, to_dict
 from himem.config.data import DataConfig
 from himem.config.flow import FlowConfig

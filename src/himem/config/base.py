@@ -52,9 +52,9 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is Any:
         return value
     if origin in (typing.Union, types.UnionType):
-        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
-            if type(None) in args:
-                return None
+        is_none = value is None or (isinstance(value, str) and value.lower() in ("none", "null"))
+        if is_none and type(None) in args:
+            return None
         errs = []
         for a in args:
             if a is type(None):
@@ -105,7 +105,7 @@ def from_dict(cls: type[T], d: dict, where: str = "config") -> T:
     types_ = _field_types(cls)
     unknown = set(d) - set(types_)
     if unknown:
-        k = sorted(unknown)[0]
+        k = min(unknown)
         raise ConfigError(f"{where}: unknown field {k!r}{closest(k, list(types_))}")
     kwargs = {k: _coerce(v, types_[k], f"{where}.{k}") for k, v in d.items()}
     return cls(**kwargs)

@@ -144,7 +144,7 @@ def chunk_targets(seq: torch.Tensor, mask: torch.Tensor, K: int) -> tuple[torch.
 
     Chunk t holds seq[t : t+K]; the mask marks which of its entries are valid.
     """
-    B, L = seq.shape[:2]
+    L = seq.shape[1]
     if L < K:
         raise DataError(f"chunk_targets: window length {L} is shorter than chunk K={K}")
     W = L - K + 1

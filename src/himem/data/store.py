@@ -259,7 +259,7 @@ class EpisodeStore:
             try:
                 g = zarr.open_group(str(path), mode="r")
                 _ = dict(g.attrs)["length"]
-            except Exception as e:
+            except Exception as e:  # noqa: BLE001 (any zarr failure becomes the named error)
                 raise DataError(
                     f"store {self.root}: episode {i} is corrupt ({type(e).__name__}: {e}); "
                     f"delete {path} and re-collect or re-import it"
@@ -294,7 +294,7 @@ class EpisodeStore:
             raise DataError(f"store {self.root}: episode {i} field {key!r} has {arr.shape[0]} rows, expected length {T}; the file is truncated, re-collect it")
         try:
             return arr[slice(start, stop)]
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001 (any zarr failure becomes the named error)
             raise DataError(
                 f"store {self.root}: episode {i} field {key!r} could not be read ({type(e).__name__}: {e}); "
                 f"the file is corrupt or truncated: delete {self.root / EP_DIR / f'{i:06d}'} and re-collect it"

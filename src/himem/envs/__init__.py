@@ -41,7 +41,7 @@ def import_mujoco():
         return require("mujoco", "sim", "the built-in suite")
     except MissingExtraError:
         raise
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 (any GL failure becomes the named error)
         gl = os.environ.get("MUJOCO_GL", "")
         raise SystemLibraryError(
             f"MuJoCo could not set up offscreen rendering with MUJOCO_GL={gl!r} ({type(e).__name__}: {e}); install the "

@@ -63,7 +63,7 @@ class PolicyServer:
                     reply = {"type": "reset_ok", "server_timing": {"reset_ms": (time.perf_counter() - t0) * 1e3}}
                 else:
                     raise ValueError(f"unknown message type {kind!r}; expected 'infer' or 'reset'")
-            except Exception as e:  # the client gets the traceback as data; the connection survives
+            except Exception as e:  # noqa: BLE001 (the client gets the traceback as data; the connection survives)
                 reply = {"type": "error", "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
             await ws.send(packb(reply))
 

@@ -51,7 +51,7 @@ def load_safetensors(path: str | os.PathLike, device: str = "cpu") -> dict[str, 
         raise DataError(f"checkpoint file {path} does not exist; train the stage that produces it first")
     try:
         return load_file(str(path), device=device)
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 (any safetensors failure becomes the named error)
         raise DataError(f"checkpoint file {path} is corrupt ({type(e).__name__}: {e}); delete it and retrain or resume from an older checkpoint") from None
 
 

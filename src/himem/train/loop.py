@@ -33,7 +33,7 @@ from himem.train import checkpoint as ckpt
 def dist_info() -> tuple[int, int, int]:
     """(rank, world_size, local_rank); (0, 1, 0) outside torchrun."""
     if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0))
+        return dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0"))
     return 0, 1, 0
 
 
