@@ -28,6 +28,25 @@ def test_ablation_labels_and_configs(tmp_path):
     assert variant_run(tmp_path / "run", "no_stage2").name == "run_no_stage2"
 
 
+@pytest.mark.parametrize("variant", ["himem", "no_memory", "no_stage2", "dense_history"])
+def test_every_variant_keeps_the_conv_stem_cache_under_the_main_run(tmp_path, monkeypatch, variant):
+    """dense_history trains under its own root but starts from the same Stage II encoder: it reads the main run's
+    conv stem cache (RUN/cache) instead of redoing the pass."""
+    from himem.quickstart import ablations
+    from himem.stages import stage3
+
+    store = make_synthetic_store(tmp_path / "s", episodes=1, T=10, size=16)
+    cfg = get_preset("tiny")
+    cfg.data.store = str(store.root)
+    calls = []
+    monkeypatch.setattr(stage3, "default_sources", lambda *a, **k: {})
+    monkeypatch.setattr(stage3, "train", lambda vcfg, root, **kw: calls.append((root, kw.get("cache_dir", root / "cache"))))
+    run = tmp_path / "run"
+    ablations.train_variant(cfg, run, variant, progress=False)
+    (root, cache), = calls
+    assert root == variant_run(run, variant) and cache == run / "cache"
+
+
 def test_options_validate():
     with pytest.raises(ConfigError, match="did you mean 'no_memory'"):
         QuickstartOptions(out="x", variants=("himem", "no_memroy"))

@@ -278,3 +278,53 @@ def test_conv_stem_cache_matches_the_live_encoder_and_is_used_by_train(tmp_path)
     state, config, _ = load_checkpoint(ck)
     assert config["_stage3"]["stem_cache"] is True and ck.name == "step_000002"
     assert all(torch.equal(state[k], s2[k]) for k in s2 if k.startswith("encoder.vision.stages.0."))
+    # the pass was kept on disk under RUN/cache/stem, one file per training episode, for a resume to read back
+    files = list((run / "cache" / "stem").glob("*/*.npz"))
+    assert len(files) == len(config["_stage3"]["train_episodes"])
+
+
+def test_conv_stem_disk_cache_is_reused_resumed_and_keyed_by_the_frozen_weights(tmp_path):
+    """StemSource(cache_dir=...): the rows read back equal the computed ones; a second pass with the same frozen
+    weights runs no episode through the stem; a killed pass resumes; other frozen weights get another key; a corrupt
+    file is recomputed; two orders (two side-by-side variants) give the same rows."""
+    from himem.data.store import EpisodeStore
+
+    cfg, _ = setup(tmp_path)
+    cfg.memory = dataclasses.replace(cfg.memory, freeze_conv_stages=1)
+    cfg.policy = dataclasses.replace(cfg.policy, spatial_stage=-1)
+    store = EpisodeStore(cfg.data.store)
+    eps = store.episode_indices()
+    torch.manual_seed(0)
+    model = stage3.build_model(cfg, store).eval()
+    args = (model.encoder, store, cfg.data.cameras, cfg.data.image_size, 1)
+    ram = stage3.StemSource(*args, eps)
+    cache = tmp_path / "cache"
+
+    part = stage3.StemSource(*args, eps[:1], cache_dir=cache)  # a pass killed after one episode
+    assert part.computed == 1
+    full = stage3.StemSource(*args, eps, cache_dir=cache, order_seed="other variant")
+    assert full.computed == len(eps) - 1  # resumed: the stored episode is read back
+    again = stage3.StemSource(*args, eps, cache_dir=cache)
+    assert again.computed == 0 and again.dir == full.dir
+    for src in (full, again):
+        assert all(np.array_equal(src.rows[i], ram.rows[i]) and src.rows[i].dtype == np.float16 for i in eps)
+    files = sorted(full.dir.glob("*.npz"))
+    assert len(files) == len(eps) and not list(full.dir.glob(".tmp-*"))
+    assert files[0].name == f"{eps[0]:06d}-{store.info(eps[0]).content_hash}.npz"
+
+    files[0].write_bytes(files[0].read_bytes()[:100])  # truncated: recomputed, and the rows are right again
+    with np.load(files[1]) as z:  # right shape and header, wrong bytes (what a power loss can leave): recomputed
+        rows, digest = z["rows"].copy(), z["digest"]
+    rows.flat[0] += 1
+    np.savez(files[1], rows=rows, digest=digest)
+    mended = stage3.StemSource(*args, eps, cache_dir=cache)
+    assert mended.computed == 2 and all(np.array_equal(mended.rows[i], ram.rows[i]) for i in eps)
+
+    with torch.no_grad():  # other frozen weights: another key, nothing read from the old one
+        next(model.encoder.vision.stages[0].parameters()).mul_(1.5)
+    other = stage3.StemSource(*args, eps, cache_dir=cache)
+    assert other.dir != full.dir and other.computed == len(eps)
+    assert not np.array_equal(other.rows[eps[0]], ram.rows[eps[0]])
+    with torch.no_grad():  # a later, trainable stage does not change the key
+        next(model.encoder.vision.stages[1].parameters()).mul_(1.5)
+    assert stage3.StemSource(*args, eps, cache_dir=cache).computed == 0

@@ -84,4 +84,5 @@ def train_variant(cfg: HiMemConfig, run: Path, variant: str, progress: bool = Tr
     vrun.mkdir(parents=True, exist_ok=True)
     if variant == "dense_history" and (run / "stage2").exists() and not (vrun / "stage2").exists():
         (vrun / "stage2").symlink_to((run / "stage2").resolve(), target_is_directory=True)  # same Stage II init
-    return stage3.train(vcfg, vrun, resume=True, progress=progress, sources=sources)
+    # the main run's conv stem cache: dense_history starts from the same Stage II encoder (no_stage2 has no frozen stages)
+    return stage3.train(vcfg, vrun, resume=True, progress=progress, sources=sources, cache_dir=run / "cache")

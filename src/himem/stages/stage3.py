@@ -7,6 +7,8 @@ Run layout (one experiment root RUN)::
     RUN/stage2/          Stage II LatentPolicy checkpoint: initialises encoder.*, planner.*, executor.*
     RUN/stage3/          this stage (memory.enabled = true)
     RUN/stage3_no_memory/  the --no-memory ablation (memory.enabled = false), everything else equal
+    RUN/cache/stem/      the frozen conv stages' output per frame (memory.freeze_conv_stages; StemSource), shared by
+                         the variants and resumed runs; safe to delete between runs
 
 Training items are windows of ``data.window`` decision steps plus K - 1 steps of action/latent targets
 (``data.window = 0``: whole episodes, one window per episode). The bank is empty at each window start and carried
@@ -125,6 +127,24 @@ class FeatureSource:
         return out
 
 
+STEM_CACHE_FORMAT = "himem-conv-stem"
+STEM_CACHE_VERSION = 1
+
+
+def stem_cache_key(vision, stages: int, image_size: int, cameras) -> str:
+    """Hash of what a cached stem depends on besides the frames: the frozen stages' weights and buffers (bit for
+    bit), how many stages, the frame size, the camera order and the cache format."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=12)
+    h.update(f"{STEM_CACHE_FORMAT}:{STEM_CACHE_VERSION}:{int(stages)}:{int(image_size)}:{','.join(cameras)};".encode())
+    for name, t in vision.stages[: int(stages)].state_dict().items():
+        a = t.detach().cpu().contiguous().numpy()
+        h.update(f"{name}:{a.dtype}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 class StemSource:
     """Cached output of the frozen first stages of the encoder's ConvEncoder (memory.freeze_conv_stages = n) for every
     frame: a PerStepSource of (T, V, C, h, w) rows, stored as float16 (half the memory of float32; the pass on it agrees
@@ -132,10 +152,24 @@ class StemSource:
 
     Frames go through the sampler's own ``frames_to_tensor``. The later stages, the projection, the pixel query and
     the rest of E_theta still run, with gradient, on every training step; only the frozen stages' forward is saved.
+
+    With ``cache_dir`` the rows are also kept on disk, one ``.npz`` per episode::
+
+        cache_dir/<key>/000123-<episode content hash>.npz     rows (T, V, C, h, w) float16, digest (blake2b of rows)
+        cache_dir/<key>/.tmp-*                                files being written (a killed pass leaves them)
+
+    ``<key>`` is ``stem_cache_key`` (the frozen weights, bit for bit), and each file name carries its episode's
+    content hash, so a file is only ever read for the same weights and the same frames: a resumed run, and every
+    variant that starts from the same Stage II encoder, read the pass back instead of redoing it. Each file is written
+    atomically; a killed pass resumes where it stopped. (Rows are read into RAM, not memory-mapped: one map per
+    episode would hold one file descriptor each.) Episodes are computed in an order drawn from ``order_seed`` and skipped once another process has
+    written them, so two variants that start together split the pass between them. An unreadable or wrongly shaped
+    file, or one whose rows do not match their digest, is recomputed.
     """
 
     def __init__(self, encoder, store: EpisodeStore, cameras, image_size: int, stages: int, episodes,
-                 batch_steps: int = 64, progress: bool = False, frames_of: Callable[[int], np.ndarray] | None = None):
+                 batch_steps: int = 64, progress: bool = False, frames_of: Callable[[int], np.ndarray] | None = None,
+                 cache_dir: str | os.PathLike | None = None, order_seed: str = ""):
         """``frames_of(i) -> (T, V, H, W, 3)`` uint8 supplies an episode's frames (e.g. ``WindowDataset.frames``, which has
         them in RAM already); by default they are read from ``store``."""
         import torch
@@ -150,24 +184,83 @@ class StemSource:
         self.stages = int(stages)
         self.rows: dict[int, np.ndarray] = {}
         vision = encoder.vision
+        n = self.stages
+        shape = (len(cameras), vision.stage_channels(n - 1), vision.stage_size(n - 1), vision.stage_size(n - 1))
+        self.dir = None if cache_dir is None else Path(cache_dir) / stem_cache_key(vision, n, image_size, cameras)
+        episodes = [int(i) for i in episodes]
+        paths = {} if self.dir is None else {i: self.dir / f"{i:06d}-{store.info(i).content_hash}.npz" for i in episodes}
+        todo = episodes
+        if self.dir is not None:
+            import hashlib
+
+            self.dir.mkdir(parents=True, exist_ok=True)
+            rank = {i: hashlib.blake2b(f"{order_seed}:{i}".encode(), digest_size=8).digest() for i in episodes}
+            todo = sorted(episodes, key=rank.__getitem__)  # another order per process: side-by-side passes split the work
         device = next(vision.parameters()).device
         was_training = vision.training
         vision.eval()
+        self.computed = 0  # episodes this process ran through the stem (the rest came from the cache)
         with torch.no_grad():
-            for i in _episode_bar(episodes, "stage3/conv stem", progress):
+            for i in _episode_bar(todo, "stage3/conv stem", progress):
+                if self.dir is not None and (row := _load_stem(paths[i], store.info(i).length, shape)) is not None:
+                    self.rows[i] = row
+                    continue
                 frames = frames_of(i)  # (T, V, H, W, 3)
                 out = []
                 for a in range(0, len(frames), batch_steps):
                     img = frames_to_tensor(frames[a : a + batch_steps], image_size).to(device)  # (n, V, 3, S, S)
                     m = vision.stem(img.flatten(0, 1), self.stages)  # (n*V, C, h, w)
                     out.append(m.reshape(*img.shape[:2], *m.shape[1:]).to(torch.float16).cpu().numpy())
-                self.rows[i] = np.concatenate(out)  # (T, V, C, h, w)
+                row = np.concatenate(out)  # (T, V, C, h, w)
+                self.computed += 1
+                if self.dir is not None:
+                    _save_stem(paths[i], row)
+                self.rows[i] = row
         vision.train(was_training)
 
     def sources(self) -> dict:
         from himem.models.himem_wam import OBS_CONV_STEM
 
         return {OBS_CONV_STEM: _ArraySource(self.rows)}
+
+
+def _digest(arr: np.ndarray) -> str:
+    import hashlib
+
+    return hashlib.blake2b(np.ascontiguousarray(arr).data, digest_size=16).hexdigest()
+
+
+def _save_stem(path: Path, arr: np.ndarray) -> None:
+    """rows + their digest in one .npz, written to a temporary name and renamed: a killed write leaves no file under
+    ``path``. No fsync (one per file added ~45 s to a ~70 s pass on our VM): the digest, checked on every read, catches a file that a
+    power loss left with the wrong bytes."""
+    import uuid
+
+    tmp = path.with_name(f".tmp-{uuid.uuid4().hex[:8]}-{path.name}")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, rows=arr, digest=np.array(_digest(arr)))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _load_stem(path: Path, length: int, shape: tuple) -> np.ndarray | None:
+    """The cached (T, V, C, h, w) float16 rows of one episode; None when missing, unreadable, not of that shape or not
+    matching their digest (the file is then recomputed and replaced)."""
+    import zipfile
+
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            row, digest = z["rows"], str(z["digest"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    if row.dtype != np.float16 or row.shape != (length, *shape) or _digest(row) != digest:
+        return None
+    return row
 
 
 class _ArraySource:
@@ -262,10 +355,12 @@ def init_from_stage2(model, stage2_dir: str | os.PathLike) -> list[str]:
 
 
 def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progress: bool = True,
-          stop_at: int | None = None, sources: dict | None = None, submodules_fn: Callable | None = None) -> Path:
+          stop_at: int | None = None, sources: dict | None = None, submodules_fn: Callable | None = None,
+          cache_dir: str | os.PathLike | None = None) -> Path:
     """Fine-tune into RUN/stage3 (or RUN/stage3_no_memory); returns the final checkpoint directory.
 
-    ``sources`` / ``submodules_fn`` replace the Stage I/II sources and modules (tests).
+    ``sources`` / ``submodules_fn`` replace the Stage I/II sources and modules (tests). ``cache_dir`` holds the
+    conv stem cache (default RUN/cache; an ablation under its own root passes the main run's, to share it).
     """
     import torch
 
@@ -315,7 +410,8 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     ds = build_dataset(cfg, store, stats, train_eps, sources, load_images=not use_feature_cache(cfg))
     if use_stem_cache(cfg):  # the frozen conv stages run once per frame (on the frames the dataset holds), not per step
         stem = StemSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, cfg.memory.freeze_conv_stages,
-                          train_eps, progress=progress, frames_of=ds.frames)
+                          train_eps, progress=progress, frames_of=ds.frames, cache_dir=Path(cache_dir or run / "cache") / "stem",
+                          order_seed=str(out))
         ds.sources.update(stem.sources())
     full["_stage3"]["window_length"] = ds.L
     trainer = Trainer(model, ds, cfg.train3, out, full, norm_stats=stats, seed=cfg.seed, progress=progress,
