@@ -1,6 +1,7 @@
 """Stage III entry point: trains for 2 steps, resumes, writes a loadable policy, inits from Stage II by name."""
 
 import dataclasses
+import os
 import sys
 from pathlib import Path
 
@@ -310,6 +311,12 @@ def test_conv_stem_disk_cache_is_reused_resumed_and_keyed_by_the_frozen_weights(
         assert all(np.array_equal(src.rows[i], ram.rows[i]) and src.rows[i].dtype == np.float16 for i in eps)
     files = sorted(full.dir.glob("*.npz"))
     assert len(files) == len(eps) and not list(full.dir.glob(".tmp-*"))
+    old, young = full.dir / ".tmp-dead-000000.npz", full.dir / ".tmp-live-000001.npz"  # a killed write; another's
+    old.write_bytes(b"x"), young.write_bytes(b"x")
+    os.utime(old, (0, 0))
+    assert stage3.StemSource(*args, eps, cache_dir=cache).computed == 0
+    assert not old.exists() and young.exists()
+    young.unlink()
     assert files[0].name == f"{eps[0]:06d}-{store.info(eps[0]).content_hash}.npz"
 
     files[0].write_bytes(files[0].read_bytes()[:100])  # truncated: recomputed, and the rows are right again

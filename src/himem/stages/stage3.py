@@ -156,15 +156,16 @@ class StemSource:
     With ``cache_dir`` the rows are also kept on disk, one ``.npz`` per episode::
 
         cache_dir/<key>/000123-<episode content hash>.npz     rows (T, V, C, h, w) float16, digest (blake2b of rows)
-        cache_dir/<key>/.tmp-*                                files being written (a killed pass leaves them)
+        cache_dir/<key>/.tmp-*                                files being written (a killed write's are removed
+                                                              by the next pass, once an hour old)
 
     ``<key>`` is ``stem_cache_key`` (the frozen weights, bit for bit), and each file name carries its episode's
     content hash, so a file is only ever read for the same weights and the same frames: a resumed run, and every
     variant that starts from the same Stage II encoder, read the pass back instead of redoing it. Each file is written
     atomically; a killed pass resumes where it stopped. (Rows are read into RAM, not memory-mapped: one map per
-    episode would hold one file descriptor each.) Episodes are computed in an order drawn from ``order_seed`` and skipped once another process has
-    written them, so two variants that start together split the pass between them. An unreadable or wrongly shaped
-    file, or one whose rows do not match their digest, is recomputed.
+    episode would hold one file descriptor each.) Episodes are computed in an order drawn from ``order_seed`` and
+    skipped once another process has written them, so two variants that start together split the pass between them.
+    An unreadable or wrongly shaped file, or one whose rows do not match their digest, is recomputed.
     """
 
     def __init__(self, encoder, store: EpisodeStore, cameras, image_size: int, stages: int, episodes,
@@ -194,6 +195,7 @@ class StemSource:
             import hashlib
 
             self.dir.mkdir(parents=True, exist_ok=True)
+            _remove_stale_tmp(self.dir)
             rank = {i: hashlib.blake2b(f"{order_seed}:{i}".encode(), digest_size=8).digest() for i in episodes}
             todo = sorted(episodes, key=rank.__getitem__)  # another order per process: side-by-side passes split the work
         device = next(vision.parameters()).device
@@ -232,8 +234,8 @@ def _digest(arr: np.ndarray) -> str:
 
 def _save_stem(path: Path, arr: np.ndarray) -> None:
     """rows + their digest in one .npz, written to a temporary name and renamed: a killed write leaves no file under
-    ``path``. No fsync (one per file added ~45 s to a ~70 s pass on our VM): the digest, checked on every read, catches a file that a
-    power loss left with the wrong bytes."""
+    ``path``. No fsync (one per file added ~45 s to a ~70 s pass on our VM): the digest, checked on every read,
+    catches a file that a power loss left with the wrong bytes."""
     import uuid
 
     tmp = path.with_name(f".tmp-{uuid.uuid4().hex[:8]}-{path.name}")
@@ -244,6 +246,18 @@ def _save_stem(path: Path, arr: np.ndarray) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def _remove_stale_tmp(folder: Path, age_s: float = 3600.0) -> None:
+    """Delete what killed writes left (``.tmp-*`` older than ``age_s``; a younger one may be another process's)."""
+    import time
+
+    for f in folder.glob(".tmp-*"):
+        try:
+            if time.time() - f.stat().st_mtime > age_s:
+                f.unlink()
+        except FileNotFoundError:  # renamed or removed meanwhile by its writer
+            pass
 
 
 def _load_stem(path: Path, length: int, shape: tuple) -> np.ndarray | None:
@@ -410,8 +424,8 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     ds = build_dataset(cfg, store, stats, train_eps, sources, load_images=not use_feature_cache(cfg))
     if use_stem_cache(cfg):  # the frozen conv stages run once per frame (on the frames the dataset holds), not per step
         stem = StemSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, cfg.memory.freeze_conv_stages,
-                          train_eps, progress=progress, frames_of=ds.frames, cache_dir=Path(cache_dir or run / "cache") / "stem",
-                          order_seed=str(out))
+                          train_eps, progress=progress, frames_of=ds.frames,
+                          cache_dir=Path(cache_dir or run / "cache") / "stem", order_seed=str(out))
         ds.sources.update(stem.sources())
     full["_stage3"]["window_length"] = ds.L
     trainer = Trainer(model, ds, cfg.train3, out, full, norm_stats=stats, seed=cfg.seed, progress=progress,
