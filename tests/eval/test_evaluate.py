@@ -116,6 +116,7 @@ def test_robustness_grid_table():
     assert g["noise"] == {"0": 1.0, "1": 1.0, "3": 1.0} and set(g["layout"]) == {"0", "1", "3"}
     assert len(res["rows"]) == 1 + 2 * 2 and res["rows"][-1]["perturb"]["distractors"] == 5
     assert "level 3" in res["text"] and res["text"].count("\n") == 3
+    assert res["policy_config"] == {"kind": "scripted_expert"}  # the result file says what was evaluated
     with pytest.raises(ConfigError, match="did you mean"):
         robustness("expert", tasks=["press_single_button"], dims=["nosie"], episodes=1, workers=1)
 

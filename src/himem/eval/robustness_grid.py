@@ -98,7 +98,10 @@ def robustness(policy_spec: str, tasks=DEFAULT_TASKS, dims=None, levels=(1, 2, 3
     for per_dim in grid.values():  # every dimension's level-0 column is the clean run
         for d in dims:
             per_dim[d] = {"0": per_dim["clean"]["0"], **per_dim[d]}
-    return {"policy": policy_spec, "tasks": list(tasks), "dimensions": dims, "levels": levels, "seeds": seeds,
+    from himem.eval.runner import policy_config
+
+    return {"policy": policy_spec, "policy_config": policy_config(None, policy_spec), "tasks": list(tasks),
+            "dimensions": dims, "levels": levels, "seeds": seeds,
             "env_kwargs": base, "rows": rows, "grid": grid, "text": grid_table(grid, dims, levels),
             "himem_version": himem.__version__, "wall_seconds": time.perf_counter() - t0,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
