@@ -86,3 +86,21 @@ def test_parallel_collection_stores_episodes_in_seed_order(tmp_path):
     assert seeds == sorted(seeds) == s["seeds_stored"] and len(seeds) == 5
     collect("press_button", 5, tmp_path / "b", **kw)
     assert EpisodeStore(tmp_path / "b").fingerprint() == store.fingerprint()
+
+
+def test_collect_under_a_perturbation_records_it(tmp_path, capsys):
+    """`himem collect --perturb light:1,layout:1`: the expert still succeeds, every episode says which perturbation it
+    was recorded under, and its frames differ from the clean recording of the same seed; a bad spec is a named error."""
+    from himem.envs.perturb import parse_spec
+
+    args = ["--task", "pick_place", "--episodes", "1", "--workers", "1", "--image-size", "16", "--noise", "0"]
+    assert cli(["collect", *args, "--out", str(tmp_path / "clean")]) == 0
+    assert cli(["collect", *args, "--out", str(tmp_path / "lit"), "--perturb", "light:1,layout:1"]) == 0
+    clean, lit = EpisodeStore(tmp_path / "clean").read_episode(0), EpisodeStore(tmp_path / "lit").read_episode(0)
+    assert lit.metadata["env"]["perturb"] == json.loads(json.dumps(parse_spec("light:1,layout:1"))) and clean.metadata["env"]["perturb"] == {}
+    assert lit.metadata["seed"] == clean.metadata["seed"]
+    assert not np.array_equal(lit.images["front"][0], clean.images["front"][0])
+    capsys.readouterr()
+    assert cli(["collect", *args, "--out", str(tmp_path / "bad"), "--perturb", "lihgt:1"]) != 0
+    assert "did you mean 'light'" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+

@@ -46,11 +46,20 @@ def add_arguments(p) -> None:
                    help="std (m, per axis) of the execution noise on the expert's moves; the stored action stays the "
                         "expert's, so the data shows recoveries (DART). 0 = clean demonstrations")
     p.add_argument("--noise-prob", type=float, default=DEFAULT_NOISE_PROB, help="probability that a move step is perturbed")
+    p.add_argument("--perturb", default=None, metavar="DIM:LEVEL",
+                   help="record under a robustness perturbation (as `himem eval --perturb`), e.g. light:1 or "
+                        "camera:1,background:2; every episode's metadata.env.perturb says which. The expert reads the "
+                        "simulator state, so it still solves the task (docs/eval.md)")
 
 
 def _env_kwargs(args) -> dict:
-    return {"image_size": args.image_size, "cameras": args.cameras.split(",") if args.cameras else None,
-            "delay": args.delay, "delay_mode": args.delay_mode, "instruction_split": args.instruction_split}
+    kw = {"image_size": args.image_size, "cameras": args.cameras.split(",") if args.cameras else None,
+          "delay": args.delay, "delay_mode": args.delay_mode, "instruction_split": args.instruction_split}
+    if getattr(args, "perturb", None):
+        from himem.envs.perturb import parse_spec
+
+        kw["perturb"] = parse_spec(args.perturb)
+    return kw
 
 
 def _init(task: str, env_kwargs: dict, noise: tuple[float, float] = (0.0, 0.5)) -> None:
