@@ -335,3 +335,31 @@ def test_conv_stem_disk_cache_is_reused_resumed_and_keyed_by_the_frozen_weights(
     with torch.no_grad():  # a later, trainable stage does not change the key
         next(model.encoder.vision.stages[1].parameters()).mul_(1.5)
     assert stage3.StemSource(*args, eps, cache_dir=cache).computed == 0
+
+
+def test_conv_stem_cache_that_cannot_be_written_is_skipped_with_a_message(tmp_path, monkeypatch, capsys):
+    """A full (or read-only) disk stops the cache, not the training: the rows are computed in RAM as before."""
+    from himem.data.store import EpisodeStore
+
+    cfg, _ = setup(tmp_path)
+    cfg.policy = dataclasses.replace(cfg.policy, spatial_stage=-1)
+    store = EpisodeStore(cfg.data.store)
+    eps = store.episode_indices()
+    model = stage3.build_model(cfg, store).eval()
+    args = (model.encoder, store, cfg.data.cameras, cfg.data.image_size, 1, eps)
+    ram = stage3.StemSource(*args)
+
+    def full_disk(path, arr):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(stage3, "_save_stem", full_disk)
+    src = stage3.StemSource(*args, cache_dir=tmp_path / "cache")
+    assert src.dir is None and src.computed == len(eps)
+    assert all(np.array_equal(src.rows[i], ram.rows[i]) for i in eps)
+    assert "No space left on device" in capsys.readouterr().err
+    ro = tmp_path / "read-only"
+    ro.write_text("a file where the cache folder would go")  # mkdir fails: the same message, the same rows
+    src = stage3.StemSource(*args, cache_dir=ro)
+    assert src.dir is None and all(np.array_equal(src.rows[i], ram.rows[i]) for i in eps)
+    assert "going on without it" in capsys.readouterr().err
+

@@ -20,6 +20,7 @@ model the optimizer step through ``model.on_step(step)``.
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -194,8 +195,11 @@ class StemSource:
         if self.dir is not None:
             import hashlib
 
-            self.dir.mkdir(parents=True, exist_ok=True)
-            _remove_stale_tmp(self.dir)
+            try:
+                self.dir.mkdir(parents=True, exist_ok=True)
+                _remove_stale_tmp(self.dir)
+            except OSError as e:
+                self._no_cache(e)
             rank = {i: hashlib.blake2b(f"{order_seed}:{i}".encode(), digest_size=8).digest() for i in episodes}
             todo = sorted(episodes, key=rank.__getitem__)  # another order per process: side-by-side passes split the work
         device = next(vision.parameters()).device
@@ -216,9 +220,18 @@ class StemSource:
                 row = np.concatenate(out)  # (T, V, C, h, w)
                 self.computed += 1
                 if self.dir is not None:
-                    _save_stem(paths[i], row)
+                    try:
+                        _save_stem(paths[i], row)
+                    except OSError as e:
+                        self._no_cache(e)
                 self.rows[i] = row
         vision.train(was_training)
+
+    def _no_cache(self, e: OSError) -> None:
+        """A full or read-only disk: the cache is an optimisation, so training goes on with the rows in RAM."""
+        print(f"stage3/conv stem: cannot write the cache in {self.dir} ({e}); going on without it (free disk space, "
+              "or delete RUN/cache, to use it)", file=sys.stderr, flush=True)
+        self.dir = None
 
     def sources(self) -> dict:
         from himem.models.himem_wam import OBS_CONV_STEM
