@@ -349,10 +349,10 @@ def test_conv_stem_cache_that_cannot_be_written_is_skipped_with_a_message(tmp_pa
     args = (model.encoder, store, cfg.data.cameras, cfg.data.image_size, 1, eps)
     ram = stage3.StemSource(*args)
 
-    def full_disk(path, arr):
+    def full_disk(path, fsync=True, **arrays):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(stage3, "_save_stem", full_disk)
+    monkeypatch.setattr(stage3, "atomic_savez", full_disk)
     src = stage3.StemSource(*args, cache_dir=tmp_path / "cache")
     assert src.dir is None and src.computed == len(eps)
     assert all(np.array_equal(src.rows[i], ram.rows[i]) for i in eps)

@@ -56,6 +56,39 @@ def atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def atomic_savez(path: Path, fsync: bool = True, **arrays) -> None:
+    """``np.savez`` into ``path`` through ``.tmp-<id>-<name>`` in the same folder and a rename: a killed write leaves
+    no file under ``path``, only a temporary one (``remove_tmp_leftovers``). ``fsync=False`` for caches whose reader
+    checks what it reads (it costs ~40 ms a file on our VM)."""
+    import numpy as np
+
+    path = Path(path)
+    tmp = path.with_name(f".tmp-{uuid.uuid4().hex[:8]}-{path.name}")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def remove_tmp_leftovers(folder: Path, older_than_s: float | None = None) -> None:
+    """Delete the ``.tmp-*`` files killed ``atomic_savez`` writes left in ``folder``: all of them, or with
+    ``older_than_s`` only those older (a younger one may be another process's write in progress)."""
+    import time
+
+    for f in Path(folder).glob(".tmp-*"):
+        try:
+            if older_than_s is None or time.time() - f.stat().st_mtime > older_than_s:
+                f.unlink()
+        except FileNotFoundError:  # renamed or removed meanwhile by its writer
+            pass
+
+
 @dataclass(frozen=True)
 class EpisodeInfo:
     index: int  # episode index in the store

@@ -21,7 +21,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -29,7 +28,7 @@ import numpy as np
 
 from himem.config.base import to_dict
 from himem.config.flow import FlowConfig
-from himem.data.store import EpisodeStore, atomic_write_text
+from himem.data.store import EpisodeStore, atomic_savez, atomic_write_text, remove_tmp_leftovers
 from himem.errors import DataError, StaleCacheError
 from himem.flow.backends import make_backend
 from himem.flow.ops import flow_to_color, normalize_flow, resize_flow, resize_frames
@@ -54,19 +53,6 @@ def episode_key(store: EpisodeStore, index: int, cfg: FlowConfig) -> str:
 
 def episode_path(root: Path, index: int) -> Path:
     return Path(root) / f"{index:06d}.npz"
-
-
-def _atomic_savez(path: Path, **arrays) -> None:
-    tmp = path.with_name(f".tmp-{uuid.uuid4().hex[:8]}-{path.name}")
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _episode_meta(path: Path) -> dict | None:
@@ -98,7 +84,7 @@ def compute_episode(store: EpisodeStore, index: int, cfg: FlowConfig, backend) -
 def _write_episode(root: Path, store: EpisodeStore, index: int, cfg: FlowConfig, backend) -> int:
     flow = compute_episode(store, index, cfg, backend)
     meta = {"episode": index, "key": episode_key(store, index, cfg), "cameras": list(store.cameras)}
-    _atomic_savez(episode_path(root, index), flow=flow.astype(np.float16), meta=np.array(json.dumps(meta)))
+    atomic_savez(episode_path(root, index), flow=flow.astype(np.float16), meta=np.array(json.dumps(meta)))
     return index
 
 
@@ -136,8 +122,7 @@ def compute_cache(
     store = store if isinstance(store, EpisodeStore) else EpisodeStore(store)
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    for p in root.glob(".tmp-*"):  # leftovers of a killed run
-        p.unlink(missing_ok=True)
+    remove_tmp_leftovers(root)  # of a killed run
     eps = store.episode_indices()
     if not eps:
         raise DataError(f"store {store.root}: has no episodes; collect or import episodes before computing flow")

@@ -28,7 +28,7 @@ import numpy as np
 
 from himem import constants as C
 from himem.config import HiMemConfig, to_dict
-from himem.data.store import EpisodeStore
+from himem.data.store import EpisodeStore, atomic_savez, remove_tmp_leftovers
 from himem.errors import DataError, StaleCacheError
 
 STAGE_PREFIXES = ("encoder.", "planner.", "executor.")  # submodules initialised from RUN/stage2
@@ -197,7 +197,7 @@ class StemSource:
 
             try:
                 self.dir.mkdir(parents=True, exist_ok=True)
-                _remove_stale_tmp(self.dir)
+                remove_tmp_leftovers(self.dir, older_than_s=3600.0)  # a younger one may be another variant's
             except OSError as e:
                 self._no_cache(e)
             rank = {i: hashlib.blake2b(f"{order_seed}:{i}".encode(), digest_size=8).digest() for i in episodes}
@@ -221,7 +221,9 @@ class StemSource:
                 self.computed += 1
                 if self.dir is not None:
                     try:
-                        _save_stem(paths[i], row)
+                        # no fsync (one per file added ~45 s to a ~70 s pass on our VM): the digest, checked on
+                        # every read, catches a file that a power loss left with the wrong bytes
+                        atomic_savez(paths[i], fsync=False, rows=row, digest=np.array(_digest(row)))
                     except OSError as e:
                         self._no_cache(e)
                 self.rows[i] = row
@@ -243,34 +245,6 @@ def _digest(arr: np.ndarray) -> str:
     import hashlib
 
     return hashlib.blake2b(np.ascontiguousarray(arr).data, digest_size=16).hexdigest()
-
-
-def _save_stem(path: Path, arr: np.ndarray) -> None:
-    """rows + their digest in one .npz, written to a temporary name and renamed: a killed write leaves no file under
-    ``path``. No fsync (one per file added ~45 s to a ~70 s pass on our VM): the digest, checked on every read,
-    catches a file that a power loss left with the wrong bytes."""
-    import uuid
-
-    tmp = path.with_name(f".tmp-{uuid.uuid4().hex[:8]}-{path.name}")
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, rows=arr, digest=np.array(_digest(arr)))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def _remove_stale_tmp(folder: Path, age_s: float = 3600.0) -> None:
-    """Delete what killed writes left (``.tmp-*`` older than ``age_s``; a younger one may be another process's)."""
-    import time
-
-    for f in folder.glob(".tmp-*"):
-        try:
-            if time.time() - f.stat().st_mtime > age_s:
-                f.unlink()
-        except FileNotFoundError:  # renamed or removed meanwhile by its writer
-            pass
 
 
 def _load_stem(path: Path, length: int, shape: tuple) -> np.ndarray | None:
