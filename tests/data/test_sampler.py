@@ -77,3 +77,27 @@ def test_chunk_targets():
     assert ch.shape == (1, 4, 3)
     assert ch[0, 1].tolist() == [1.0, 2.0, 3.0]
     assert m[0, 2].tolist() == [True, True, False]
+
+
+def test_cameras_of_different_frame_sizes(tmp_path):
+    """A 32 px scene camera beside a 16 px wrist camera: training sees each view resized as inference resizes it."""
+    from himem.data.sampler import stack_views
+    from himem.data.store import EpisodeStore
+    from himem.data.synthetic import make_episode
+    from himem.data.transforms import images_to_tensor
+
+    big, small = make_episode(T=6, size=32, seed=1), make_episode(T=6, size=16, seed=1)
+    ep = big
+    ep.images["wrist"] = small.images["wrist"]
+    store = EpisodeStore.create(tmp_path / "mixed", cameras={"front": (32, 32), "wrist": (16, 16)}, proprio_dim=4, action_dim=2)
+    store.append(ep)
+    ds = WindowDataset(store, ["front", "wrist"], length=3, image_size=24, stats=load_or_compute_stats(store))
+    item = ds[2]
+    raw = store.read_episode(0)
+    want = images_to_tensor({c: raw.images[c][2:5] for c in ("front", "wrist")}, ["front", "wrist"], 24)  # (3, 2, 3, 24, 24)
+    assert item[C.OBS_IMAGES].shape == (3, 2, 3, 24, 24) and torch.equal(item[C.OBS_IMAGES], want)
+    frames = ds.frames(0)  # uint8 (T, V, 24, 24, 3), used by the stages' per-episode passes
+    assert frames.shape == (6, 2, 24, 24, 3)
+    assert (torch.from_numpy(frames[2:5]).movedim(-1, -3).float() / 255 - want).abs().max() <= 0.5 / 255 + 1e-6
+    with pytest.raises(DataError, match="frame sizes"):
+        stack_views(raw, ["front", "wrist"])

@@ -19,7 +19,7 @@ from torch.utils.data import Dataset
 from himem import constants as C
 from himem.data.normalize import Normalizer
 from himem.data.store import EpisodeStore
-from himem.data.transforms import frames_to_tensor
+from himem.data.transforms import frames_to_tensor, images_to_tensor
 from himem.errors import DataError
 
 
@@ -83,7 +83,7 @@ class WindowDataset(Dataset):
         ep = self._mem.get(i)
         if ep is None or not self.load_images:
             ep = self.store.read_episode(i, cameras=self.cameras)
-        return stack_views(ep, self.cameras)
+        return stack_views(ep, self.cameras, self.S)
 
     def item_lengths(self) -> list[int]:
         """Valid (unpadded) steps of every item, in index order (for length-grouped batches)."""
@@ -123,8 +123,8 @@ class WindowDataset(Dataset):
             C.OBS_INSTRUCTION: ep.instruction,
         }
         if self.load_images:
-            frames = np.stack([_pad_rows(ep.images[c][sl], self.L, "edge") for c in self.cameras], axis=1)  # (L, V, H, W, 3)
-            item[C.OBS_IMAGES] = frames_to_tensor(frames, self.S)  # (L, V, 3, S, S)
+            views = {c: _pad_rows(ep.images[c][sl], self.L, "edge") for c in self.cameras}  # each (L, H_c, W_c, 3)
+            item[C.OBS_IMAGES] = images_to_tensor(views, self.cameras, self.S)  # (L, V, 3, S, S), as at inference
         for key, src in self.sources.items():
             rows = np.asarray(src.read(i, s, e))
             m = np.zeros(self.L, bool)
@@ -134,9 +134,28 @@ class WindowDataset(Dataset):
         return item
 
 
-def stack_views(ep, cameras) -> np.ndarray:
-    """An episode's frames of ``cameras``, view axis second: (T, V, H, W, 3) uint8."""
-    return np.stack([ep.images[c] for c in cameras], axis=1)
+def stack_views(ep, cameras, image_size: int | None = None) -> np.ndarray:
+    """An episode's frames of ``cameras``, view axis second: (T, V, H, W, 3) uint8.
+
+    Views of different frame sizes (a LeRobot wrist camera beside a 640 x 480 scene camera) cannot share one array:
+    each is then resized to ``image_size`` x ``image_size`` with the resize the model's input goes through
+    (``frames_to_tensor``), so what follows sees the frames it would see at inference, up to uint8 rounding.
+    """
+    views = [np.asarray(ep.images[c]) for c in cameras]
+    if len({v.shape[1:3] for v in views}) > 1:
+        if image_size is None:
+            raise DataError(f"cameras {list(cameras)} have frame sizes {[v.shape[1:3] for v in views]}; "
+                            "pass image_size to bring them to one size (data.image_size)")
+        views = [resize_view(v, image_size) for v in views]
+    return np.stack(views, axis=1)
+
+
+def resize_view(frames: np.ndarray, image_size: int) -> np.ndarray:
+    """(T, H, W, 3) uint8 -> (T, S, S, 3) uint8 through ``frames_to_tensor`` (the model's own resize)."""
+    if frames.shape[1:3] == (image_size, image_size):
+        return frames
+    t = frames_to_tensor(frames, image_size)  # (T, 3, S, S) in [0, 1]
+    return t.mul_(255.0).round_().clamp_(0, 255).to(torch.uint8).movedim(-3, -1).numpy()
 
 
 def chunk_targets(seq: torch.Tensor, mask: torch.Tensor, K: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -74,7 +74,7 @@ class DiscoveryDataset(Dataset):
         """(V, H, W, 3) uint8 frame t of episode i (whole episode cached on first use)."""
         if i not in self._frames:
             ep = self.store.read_episode(i, cameras=self.cameras)
-            self._frames[i] = stack_views(ep, self.cameras)  # (T, V, H, W, 3)
+            self._frames[i] = stack_views(ep, self.cameras, self.S)  # (T, V, H, W, 3)
         return self._frames[i][t]
 
     def __getitem__(self, k: int) -> dict:

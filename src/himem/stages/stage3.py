@@ -102,7 +102,7 @@ class FeatureSource:
         with torch.no_grad():
             for i in _episode_bar(episodes, "stage3/encode", progress):
                 ep = store.read_episode(i, cameras=cameras)
-                frames = stack_views(ep, cameras)  # (T, V, H, W, 3)
+                frames = stack_views(ep, cameras, image_size)  # (T, V, H, W, 3)
                 prop = norm.normalize(C.PROPRIO, ep.proprio).astype(np.float32)
                 xs, ts = [], []
                 for a in range(0, ep.length, batch_steps):
@@ -181,7 +181,7 @@ class StemSource:
 
         if frames_of is None:
             def frames_of(i):
-                return stack_views(store.read_episode(i, cameras=cameras), cameras)
+                return stack_views(store.read_episode(i, cameras=cameras), cameras, image_size)
 
         self.stages = int(stages)
         self.rows: dict[int, np.ndarray] = {}
