@@ -7,6 +7,10 @@ from typing import Literal
 
 from himem.config.base import check
 
+# Appended to the grounding options' errors when the warmup is off: everything that turns it off, in one line.
+OFF_HINT = (" (the warmup off, as for a robot other than the suite's: policy.ground_steps=0 policy.ground_colour_weight=0 "
+            "policy.ground_freeze=false)")
+
 
 @dataclass
 class PolicyConfig:
@@ -84,9 +88,10 @@ class PolicyConfig:
         check(self.ground_colour_weight == 0 or (self.ground_steps > 0 and self.spatial_palette > 0), f"{w}.ground_colour_weight",
               f"the colour target trains pixel query 0's palette distribution in the grounding warmup: it needs policy.ground_steps >= 1 "
               f"and policy.spatial_palette >= 1 (got ground_steps={self.ground_steps}, spatial_palette={self.spatial_palette}); "
-              "or set ground_colour_weight=0")
+              "or set ground_colour_weight=0" + OFF_HINT * (self.ground_steps == 0))
         check(not self.ground_freeze or self.ground_steps > 0, f"{w}.ground_freeze",
-              f"freezes what the grounding warmup trained: it needs policy.ground_steps >= 1 (got {self.ground_steps}); or set ground_freeze=false")
+              f"freezes what the grounding warmup trained: it needs policy.ground_steps >= 1 (got {self.ground_steps}); or set ground_freeze=false"
+              + OFF_HINT)
         check(self.ground_frames >= 0, f"{w}.ground_frames", f"expected >= 0 (0 = every frame before the first event), got {self.ground_frames}")
         check(self.ground_batch >= 1, f"{w}.ground_batch", f"expected >= 1, got {self.ground_batch}")
         check(self.ground_lr > 0, f"{w}.ground_lr", f"expected > 0, got {self.ground_lr}")
