@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("himem.cli.eval", "roll a policy out closed loop on the built-in suite"),
     "quickstart": ("himem.cli.quickstart", "collect, train all stages and ablations, evaluate, report"),
     "serve": ("himem.cli.serve", "serve a policy over websockets (openpi-style)"),
+    "import-lerobot": ("himem.cli.import_lerobot", "import a local LeRobot dataset (v3.0 / v2.1) into a himem store"),
     "store": ("himem.cli.store", "inspect or check an episode store"),
 }
 

@@ -4,7 +4,7 @@ An episode is T steps of synchronized multi-camera RGB frames, proprioception, a
 actions. Action-free videos are first class: ``action_mask`` marks which steps carry a label.
 
 Mapping other formats onto it without loss:
-- LeRobot v3: ``observation.images.<cam>`` -> ``images[cam]``, ``observation.state`` -> ``proprio``,
+- LeRobot v3 (implemented in ``himem.data.lerobot``): ``observation.images.<cam>`` -> ``images[cam]``, ``observation.state`` -> ``proprio``,
   ``action`` -> ``action`` (mask all True), ``task`` -> ``instruction``, dataset fps -> ``fps``;
   every other per-frame feature goes to ``extras`` and every other field to ``metadata``.
 - robomimic / LIBERO HDF5: ``data/demo_i/obs/<cam>_image`` -> ``images[cam]``, the concatenated

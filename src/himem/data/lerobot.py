@@ -1,0 +1,399 @@
+"""LeRobot datasets in: read a LeRobot dataset (v3.0, or v2.1) from its local root into himem episodes.
+
+A LeRobot root holds ``meta/info.json`` (fps, features, path templates), the tasks, per-episode metadata, the
+per-frame table in parquet files and, for ``dtype: video`` features, mp4 files. v3.0 packs many episodes in one
+parquet / mp4 file (``meta/episodes/chunk-*/file-*.parquet`` says where each episode lies: ``data/chunk_index``,
+``data/file_index``, ``videos/<key>/{chunk_index,file_index,from_timestamp,to_timestamp}``); v2.1 has one parquet and
+one mp4 per episode (``meta/episodes.jsonl``, ``meta/tasks.jsonl``).
+
+The files are read directly with ``pyarrow`` (parquet) and ``av`` (PyAV: video, AV1 included), the ``lerobot`` extra,
+not through the ``lerobot`` package, which pins an older torch than ours. Nothing is fetched: ``root`` is a local
+folder (``huggingface-cli download --repo-type dataset REPO --local-dir ROOT`` puts a Hub dataset there).
+
+Mapping (as ``himem.data.schema`` describes it): ``observation.images.<cam>`` -> ``images[<cam>]`` (or the names
+``cameras`` gives), ``observation.state`` -> ``proprio``, ``action`` -> ``action`` (every step labelled),
+the episode's first task -> ``instruction``, fps -> ``fps``; every other numeric per-frame feature (``next.reward``,
+``task_index``, ...) -> ``extras``; the dataset's version, robot type, feature names and the episode's index and tasks
+-> ``metadata`` (under ``"lerobot"``).
+
+``import_lerobot`` appends the episodes to a himem store, resumably: each stored episode records its LeRobot
+episode index, and a re-run skips the ones already there (a killed import loses at most the episode it was writing).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from himem._optional import require
+from himem.config.base import closest
+from himem.data.schema import Episode
+from himem.errors import DataError
+
+INFO_PATH = "meta/info.json"
+BOOKKEEPING = ("index", "episode_index", "frame_index", "timestamp")  # per-frame columns the mapping consumes
+FIX_ROOT = "pass the folder that holds meta/info.json, data/ and videos/ (e.g. huggingface-cli download --repo-type dataset REPO --local-dir ROOT)"
+
+
+def _pq():
+    return require("pyarrow.parquet", "lerobot", "reading LeRobot parquet files")
+
+
+@dataclass(frozen=True)
+class LeRobotMapping:
+    """Which LeRobot features become which himem fields."""
+
+    cameras: dict[str, str] | None = None  # himem camera name -> LeRobot feature key; None: every video/image feature, named by its last dotted part
+    state_key: str = "observation.state"  # feature that becomes proprio (T, P)
+    action_key: str | None = "action"  # feature that becomes action (T, A); None: action-free episodes (videos only)
+    size: tuple[int, int] | None = None  # resize every frame to (H, W); None keeps the dataset's frame size
+    task: str | None = None  # himem task name of every episode; None: the dataset folder's name
+
+
+@dataclass
+class LeRobotDataset:
+    """A LeRobot dataset on disk: its info, tasks and per-episode rows; ``read_episode(i)`` gives a himem Episode."""
+
+    root: Path
+    info: dict[str, Any] = field(init=False)
+    version: str = field(init=False)  # "v3.0" or "v2.1" (codebase_version)
+    tasks: dict[int, str] = field(init=False)  # task_index -> task text
+    episodes: dict[int, dict[str, Any]] = field(init=False)  # episode_index -> its metadata row
+    _table_cache: tuple[Path, Any] | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.root = Path(self.root)
+        path = self.root / INFO_PATH
+        if not path.is_file():
+            raise DataError(f"LeRobot dataset {self.root}: no {INFO_PATH}; {FIX_ROOT}")
+        try:
+            self.info = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise DataError(f"LeRobot dataset {self.root}: {INFO_PATH} is not valid JSON ({e}); download the dataset again") from None
+        version = str(self.info.get("codebase_version", ""))
+        if version.startswith("v3"):
+            self.version = "v3.0"
+            self.tasks, self.episodes = self._meta_v3()
+        elif version.startswith("v2"):
+            self.version = "v2.1"
+            self.tasks, self.episodes = self._meta_v2()
+        else:
+            raise DataError(f"LeRobot dataset {self.root}: codebase_version {version!r} in {INFO_PATH}; expected v3.0 or v2.x "
+                            "(convert v1.x datasets with lerobot's conversion script first)")
+        for key in ("fps", "features"):
+            if key not in self.info:
+                raise DataError(f"LeRobot dataset {self.root}: {INFO_PATH} has no {key!r}; download the dataset again")
+
+    # ---- metadata ------------------------------------------------------------------------------------------------
+    def _meta_v3(self) -> tuple[dict[int, str], dict[int, dict[str, Any]]]:
+        pq = _pq()
+        tpath = self.root / "meta" / "tasks.parquet"
+        if not tpath.is_file():
+            raise DataError(f"LeRobot dataset {self.root}: no meta/tasks.parquet; {FIX_ROOT}")
+        t = pq.read_table(tpath).to_pydict()
+        text_col = next((c for c in ("task", "__index_level_0__") if c in t), None)
+        if text_col is None or "task_index" not in t:
+            raise DataError(f"LeRobot dataset {self.root}: meta/tasks.parquet has columns {sorted(t)}, expected task_index "
+                            "and the task text (column 'task' or the pandas index); download the dataset again")
+        tasks = {int(i): str(s) for i, s in zip(t["task_index"], t[text_col], strict=True)}
+        files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        if not files:
+            raise DataError(f"LeRobot dataset {self.root}: no meta/episodes/chunk-*/file-*.parquet; {FIX_ROOT}")
+        episodes: dict[int, dict[str, Any]] = {}
+        for f in files:
+            d = pq.read_table(f, columns=[c for c in pq.read_schema(f).names if not c.startswith("stats/")]).to_pydict()
+            for r in range(len(d["episode_index"])):
+                row = {k: v[r] for k, v in d.items()}
+                episodes[int(row["episode_index"])] = row
+        return tasks, episodes
+
+    def _meta_v2(self) -> tuple[dict[int, str], dict[int, dict[str, Any]]]:
+        def jsonl(name: str) -> list[dict[str, Any]]:
+            p = self.root / "meta" / name
+            if not p.is_file():
+                raise DataError(f"LeRobot dataset {self.root}: no meta/{name}; {FIX_ROOT}")
+            try:
+                return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+            except json.JSONDecodeError as e:
+                raise DataError(f"LeRobot dataset {self.root}: meta/{name} is not JSON lines ({e}); download the dataset again") from None
+
+        tasks = {int(r["task_index"]): str(r["task"]) for r in jsonl("tasks.jsonl")}
+        episodes = {int(r["episode_index"]): r for r in jsonl("episodes.jsonl")}
+        return tasks, episodes
+
+    @property
+    def fps(self) -> float:
+        return float(self.info["fps"])
+
+    @property
+    def features(self) -> dict[str, dict[str, Any]]:
+        return self.info["features"]
+
+    @property
+    def camera_keys(self) -> list[str]:
+        """Features that hold frames (dtype video or image), in info.json's order."""
+        return [k for k, f in self.features.items() if f.get("dtype") in ("video", "image")]
+
+    def default_cameras(self) -> dict[str, str]:
+        """himem camera name -> feature key: ``observation.images.top`` -> ``top``."""
+        out: dict[str, str] = {}
+        for k in self.camera_keys:
+            name = k.split(".")[-1]
+            if name in out:  # two features ending alike: keep the full key for the second
+                name = k
+            out[name] = k
+        return out
+
+    def check_key(self, key: str, what: str, kinds: tuple[str, ...] | None = None) -> None:
+        """Raise a DataError naming ``key``, the features there are and the closest one, if ``key`` is not a feature."""
+        feats = self.features if kinds is None else {k: f for k, f in self.features.items() if f.get("dtype") in kinds}
+        if key not in feats:
+            raise DataError(f"LeRobot dataset {self.root}: {what} {key!r} is not a feature{closest(key, list(feats))}; "
+                            f"its features are {sorted(feats)}")
+
+    # ---- one episode -------------------------------------------------------------------------------------------
+    def _frames_table(self, ep: int):
+        """The episode's per-frame rows (a pyarrow table sorted by frame_index)."""
+        pq = _pq()
+        row = self.episodes[ep]
+        chunks = int(self.info.get("chunks_size", 1000))
+        if self.version == "v3.0":
+            tmpl = self.info.get("data_path", "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
+            path = self.root / tmpl.format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
+        else:
+            tmpl = self.info.get("data_path", "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet")
+            path = self.root / tmpl.format(episode_chunk=ep // chunks, episode_index=ep)
+        if not path.is_file():
+            raise DataError(f"LeRobot dataset {self.root}: episode {ep}: its data file {path} is missing; download the dataset again")
+        if self._table_cache is None or self._table_cache[0] != path:  # v3 files hold many episodes: read each once
+            try:
+                self._table_cache = (path, pq.read_table(path))
+            except Exception as e:  # noqa: BLE001 - any parquet failure becomes one line naming the file
+                raise DataError(f"LeRobot dataset {self.root}: episode {ep}: cannot read {path} ({type(e).__name__}: {e}); "
+                                "the file is corrupt, download the dataset again") from None
+        import pyarrow.compute as pc
+
+        table = self._table_cache[1]
+        if "episode_index" in table.column_names:
+            table = table.filter(pc.equal(table["episode_index"], ep))
+        if "frame_index" in table.column_names:
+            table = table.sort_by("frame_index")
+        return table
+
+    @staticmethod
+    def _column(table, key: str) -> np.ndarray:
+        """(T, D) array of a numeric per-frame column (scalars become D = 1)."""
+        import pyarrow as pa
+
+        col = table[key].combine_chunks()
+        n = len(col)
+        if pa.types.is_list(col.type) or pa.types.is_large_list(col.type) or pa.types.is_fixed_size_list(col.type):
+            vals = col.flatten().to_numpy(zero_copy_only=False)
+            return np.asarray(vals).reshape(n, -1) if n else np.zeros((0, 0))
+        return np.asarray(col.to_numpy(zero_copy_only=False)).reshape(n, 1)
+
+    def _video_frames(self, ep: int, key: str, T: int) -> np.ndarray:
+        """(T, H, W, 3) uint8 frames of video feature ``key`` for episode ``ep`` (decoded with PyAV)."""
+        av = require("av", "lerobot", "decoding LeRobot videos")
+        row = self.episodes[ep]
+        chunks = int(self.info.get("chunks_size", 1000))
+        if self.version == "v3.0":
+            tmpl = self.info.get("video_path", "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
+            try:
+                path = self.root / tmpl.format(video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]),
+                                               file_index=int(row[f"videos/{key}/file_index"]))
+                t0 = float(row[f"videos/{key}/from_timestamp"])
+            except KeyError as e:
+                raise DataError(f"LeRobot dataset {self.root}: episode {ep}: meta/episodes has no {e.args[0]!r} for video "
+                                f"{key!r}; download the dataset again") from None
+        else:
+            tmpl = self.info.get("video_path", "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
+            path = self.root / tmpl.format(episode_chunk=ep // chunks, video_key=key, episode_index=ep)
+            t0 = 0.0
+        if not path.is_file():
+            raise DataError(f"LeRobot dataset {self.root}: episode {ep}, camera {key!r}: video {path} is missing; "
+                            "download the dataset's videos too")
+        fps = self.fps
+        out: np.ndarray | None = None
+        got = np.zeros(T, bool)
+        try:
+            with av.open(str(path)) as container:
+                stream = container.streams.video[0]
+                if t0 > 0:
+                    container.seek(int(t0 / stream.time_base), stream=stream, backward=True, any_frame=False)
+                for frame in container.decode(stream):
+                    if frame.time is None:
+                        continue
+                    i = round((float(frame.time) - t0) * fps)
+                    if i < 0:
+                        continue
+                    if i >= T:
+                        break
+                    img = frame.to_ndarray(format="rgb24")
+                    if out is None:
+                        out = np.zeros((T, *img.shape), np.uint8)
+                    out[i] = img
+                    got[i] = True
+        except av.error.FFmpegError as e:
+            raise DataError(f"LeRobot dataset {self.root}: episode {ep}, camera {key!r}: cannot decode {path} ({e}); "
+                            "the file is corrupt or its codec is not in this PyAV build") from None
+        if out is None or not got.all():
+            missing = int((~got).sum())
+            raise DataError(f"LeRobot dataset {self.root}: episode {ep}, camera {key!r}: {missing} of {T} frames are not "
+                            f"in {path} at {fps:g} fps from {t0:.3f} s; the video and meta/episodes disagree (download again)")
+        return out
+
+    def _image_frames(self, table, ep: int, key: str) -> np.ndarray:
+        """(T, H, W, 3) uint8 frames of an image feature stored in the parquet rows (PNG/JPEG bytes or paths)."""
+        import io
+
+        from PIL import Image
+
+        frames = []
+        for t, cell in enumerate(table[key].to_pylist()):
+            try:
+                if isinstance(cell, dict) and cell.get("bytes"):
+                    img = Image.open(io.BytesIO(cell["bytes"]))
+                elif isinstance(cell, dict) and cell.get("path"):
+                    img = Image.open(self.root / cell["path"])
+                else:
+                    raise ValueError(f"cell is {type(cell).__name__}, expected {{bytes, path}}")
+                frames.append(np.asarray(img.convert("RGB"), np.uint8))
+            except Exception as e:  # noqa: BLE001 - any decoding failure becomes one line naming the frame
+                raise DataError(f"LeRobot dataset {self.root}: episode {ep}, camera {key!r}, frame {t}: cannot decode the "
+                                f"image ({type(e).__name__}: {e}); download the dataset again") from None
+        return np.stack(frames)
+
+    def read_episode(self, ep: int, mapping: LeRobotMapping | None = None) -> Episode:
+        """Episode ``ep`` as a himem Episode (not yet validated: ``EpisodeStore.append`` does that)."""
+        m = mapping or LeRobotMapping()
+        if ep not in self.episodes:
+            raise DataError(f"LeRobot dataset {self.root}: no episode {ep}; it has {len(self.episodes)} "
+                            f"({min(self.episodes, default=0)}..{max(self.episodes, default=-1)})")
+        cams = m.cameras or self.default_cameras()
+        if not cams:
+            raise DataError(f"LeRobot dataset {self.root}: no video or image feature; himem episodes need at least one camera")
+        for key in cams.values():
+            self.check_key(key, "camera", ("video", "image"))
+        self.check_key(m.state_key, "state key (--state)")
+        if m.action_key is not None:
+            self.check_key(m.action_key, "action key (--action)")
+        table = self._frames_table(ep)
+        T = table.num_rows
+        if T == 0:
+            raise DataError(f"LeRobot dataset {self.root}: episode {ep} has no frames in its data file; drop it (--episodes)")
+        proprio = self._column(table, m.state_key).astype(np.float32)
+        action = None if m.action_key is None else self._column(table, m.action_key).astype(np.float32)
+        images = {}
+        for name, key in cams.items():
+            kind = self.features[key]["dtype"]
+            frames = self._video_frames(ep, key, T) if kind == "video" else self._image_frames(table, ep, key)
+            images[name] = resize_frames(frames, m.size) if m.size else frames
+        used = {m.state_key, m.action_key, *cams.values(), *BOOKKEEPING}
+        extras = {}
+        for key in table.column_names:
+            if key in used:
+                continue
+            try:
+                arr = self._column(table, key)
+            except Exception:  # noqa: BLE001, S112 - a non-numeric column (strings, structs) stays out of extras
+                continue
+            if arr.dtype.kind in "biuf":
+                extras[key] = arr
+        row = self.episodes[ep]
+        task_list = row.get("tasks") or []
+        if isinstance(task_list, str):
+            task_list = [task_list]
+        if not task_list and "task_index" in extras:
+            task_list = [self.tasks.get(int(extras["task_index"][0, 0]), "")]
+        feats = self.features
+        meta = {"lerobot": {
+            "root": str(self.root.resolve()), "codebase_version": self.version, "episode_index": int(ep),
+            "tasks": [str(t) for t in task_list], "robot_type": self.info.get("robot_type"),
+            "cameras": dict(cams), "state_key": m.state_key, "action_key": m.action_key,
+            "state_names": feats[m.state_key].get("names"),
+            "action_names": feats[m.action_key].get("names") if m.action_key else None,
+        }}
+        return Episode(images=images, proprio=proprio, action=action, instruction=str(task_list[0]) if task_list else "",
+                       task=m.task or self.root.resolve().name, fps=self.fps, extras=extras, metadata=meta)
+
+
+def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(T, H, W, 3) uint8 -> (T, size[0], size[1], 3), antialiased (PIL's bilinear filter widens when shrinking)."""
+    from PIL import Image
+
+    h, w = size
+    if frames.shape[1:3] == (h, w):
+        return frames
+    return np.stack([np.asarray(Image.fromarray(f).resize((w, h), Image.Resampling.BILINEAR)) for f in frames])
+
+
+def parse_cameras(spec: str | None) -> dict[str, str] | None:
+    """``front=observation.images.top,wrist=observation.images.wrist`` (or bare keys) -> {name: key}."""
+    if not spec:
+        return None
+    out = {}
+    for part in spec.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        name, _, key = part.partition("=")
+        if not key:
+            name, key = part.split(".")[-1], part
+        out[name.strip()] = key.strip()
+    return out
+
+
+def import_lerobot(root: str | Path, out: str | Path, mapping: LeRobotMapping | None = None, episodes: list[int] | None = None,
+                   action_dim: int | None = None, progress: bool = True) -> dict[str, Any]:
+    """Append LeRobot episodes to the himem store ``out`` (created on first use); returns a summary.
+
+    Resumable: an episode whose LeRobot index the store already holds (from this dataset) is skipped. ``action_dim``
+    is needed only for action-free imports (``mapping.action_key=None``), where the store cannot learn it.
+    """
+    from tqdm.auto import tqdm
+
+    from himem.data.store import EpisodeStore
+
+    m = mapping or LeRobotMapping()
+    ds = LeRobotDataset(Path(root))
+    todo = sorted(ds.episodes) if episodes is None else list(episodes)
+    for e in todo:
+        if e not in ds.episodes:
+            raise DataError(f"LeRobot dataset {ds.root}: --episodes names episode {e}, which it does not have "
+                            f"({len(ds.episodes)} episodes, {min(ds.episodes, default=0)}..{max(ds.episodes, default=-1)})")
+    out = Path(out)
+    source = str(ds.root.resolve())
+    store = EpisodeStore(out) if (out / "store.json").exists() else None
+    done: set[int] = set()
+    if store is not None:
+        src = store.meta.get("info", {}).get("lerobot", {})
+        if src and src.get("root") != source:
+            raise DataError(f"store {out}: holds an import of {src.get('root')}, not {source}; use another --out")
+        for i in store.episode_indices():
+            lr = store.info(i).metadata.get("lerobot", {})
+            if lr.get("root") == source:
+                done.add(int(lr["episode_index"]))
+    skipped = [e for e in todo if e in done]
+    todo = [e for e in todo if e not in done]
+    written = 0
+    for e in tqdm(todo, desc=f"import {ds.root.name}", unit="ep", disable=not progress):
+        episode = ds.read_episode(e, m)
+        if store is None:
+            adim = episode.action.shape[1] if episode.action is not None else action_dim
+            if adim is None:
+                raise DataError("an action-free import (--action none) needs --action-dim: the store records the robot's action size")
+            info = {"lerobot": {"root": source, "codebase_version": ds.version, "fps": ds.fps,
+                                "robot_type": ds.info.get("robot_type"), "mapping": {
+                                    "cameras": episode.metadata["lerobot"]["cameras"], "state_key": m.state_key,
+                                    "action_key": m.action_key, "size": list(m.size) if m.size else None}}}
+            store = EpisodeStore.create(out, cameras={c: a.shape[1:3] for c, a in episode.images.items()},
+                                        proprio_dim=episode.proprio.shape[1], action_dim=int(adim), fps=ds.fps, info=info)
+        store.append(episode)
+        written += 1
+    return {"dataset": source, "codebase_version": ds.version, "store": str(out), "written": written,
+            "skipped_already_there": len(skipped), "episodes_in_store": len(store) if store is not None else 0}
