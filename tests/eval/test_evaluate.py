@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import typing
 import json
 import os
 
@@ -157,3 +158,54 @@ def test_memory_trace_fallback():
     # env steps 1, 3, 5, ... run a model step; model steps 0, 2, 4 write
     assert tr["memory_write"][:6] == [True, False, False, False, True, False]
     assert tr["read_gate"][0] == 0.25 and tr["read_gate"][1] is None and tr["bank_size"][:3] == [1, 1, 1]
+
+
+class HoldStill:
+    """A served policy: zero actions, and what it was reset with (one instance per connection)."""
+
+    seeds: typing.ClassVar[list] = []
+
+    def reset(self, seed=None):
+        HoldStill.seeds.append(seed)
+
+    def select_action(self, obs):
+        assert obs["images"]["front"].shape == (24, 24, 3)  # the env rendered at the size the metadata gave
+        return np.zeros(4, np.float32)
+
+
+def test_policy_served_over_websockets_is_evaluated(tmp_path):
+    """--policy ws://HOST:PORT: each worker gets its own session; frame size and config come from the handshake."""
+    import asyncio
+    import threading
+
+    pytest.importorskip("websockets")
+    from himem.eval import evaluate
+    from himem.serve.server import PolicyServer
+
+    meta = {"image_size": 24, "config": {"kind": "hold_still"}}
+    srv = PolicyServer(HoldStill, metadata=meta, port=0)
+    loop, ready, box = asyncio.new_event_loop(), asyncio.Event(), {}
+
+    def serve():
+        asyncio.set_event_loop(loop)
+        box["stop"] = asyncio.Event()
+        loop.run_until_complete(srv.serve_async(ready=ready, stop=box["stop"]))
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    for _ in range(200):
+        if ready.is_set():
+            break
+        threading.Event().wait(0.02)
+    try:
+        res = evaluate(f"ws://127.0.0.1:{srv.port}", "press_single_button", 3, workers=1, progress=False)
+        assert res["env"]["image_size"] == 24 and res["policy_config"] == {"kind": "hold_still"}
+        assert res["success_rate"] == 0.0 and HoldStill.seeds == [1_000_000, 1_000_001, 1_000_002]
+        assert srv.sessions == 1
+        two = evaluate(f"ws://127.0.0.1:{srv.port}", "press_single_button", 2, workers=2, progress=False)
+        assert two["episodes"] == 2 and srv.sessions == 3  # one more connection per worker
+    finally:
+        loop.call_soon_threadsafe(box["stop"].set)
+        th.join(timeout=5)
+    with pytest.raises(ConfigError, match="cannot reach a policy server"):
+        evaluate(f"ws://127.0.0.1:{srv.port}", "press_single_button", 1, workers=1, progress=False)

@@ -163,3 +163,19 @@ def test_plot_memory_trace(tmp_path):
     abl = make_policy(enabled=False)
     with pytest.raises(DataError, match="no memory"):
         plot_memory_trace(abl.memory_trace, tmp_path / "x.png")
+
+
+def test_metadata_names_what_a_robot_must_send():
+    """The server's handshake: cameras, frame size, dims, chunk and the full config, all JSON-able."""
+    import json as _json
+
+    for enabled in (True, False):
+        pol = make_policy(enabled=enabled)
+        m = pol.metadata()
+        assert m["memory"] is enabled
+    m = make_policy().metadata()
+    pol = make_policy()
+    assert m["cameras"] == pol.cameras and m["image_size"] == pol.image_size and m["chunk"] == pol.chunk
+    assert m["action_dim"] == pol.model.spec.action_dim and m["proprio_dim"] == pol.proprio_dim
+    assert m["config"]["data"]["cameras"] == pol.cameras
+    _json.dumps(m)

@@ -60,6 +60,7 @@ def test_msgpack_numpy_round_trip():
     assert y["b"] == "text" and y["c"] == [1, 2]
     np.testing.assert_array_equal(y["a"], x["a"])
     assert y["img"].dtype == np.uint8 and y["img"].shape == (4, 4, 3)
+    assert y["img"].flags.writeable and y["a"].flags.writeable  # torch.from_numpy takes them without a warning
 
 
 def test_sessions_reset_errors_and_timing(server):

@@ -16,7 +16,8 @@ HELP = "roll a policy out closed loop on the built-in suite (seeds disjoint from
 def add_arguments(p) -> None:
     from himem.eval.runner import default_workers
 
-    p.add_argument("--policy", required=True, help="'expert' or a checkpoint / run directory (HiMemPolicy)")
+    p.add_argument("--policy", required=True, help="'expert', a checkpoint / run directory (HiMemPolicy), 'module:factory', or ws://HOST:PORT (a policy "
+                        "served by `himem serve` or any server speaking its protocol)")
     p.add_argument("--task", required=True, help="suite task, e.g. press_button (see docs/suite.md)")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed-start", type=int, default=None, help="first seed (default 1_000_000, disjoint from collection)")

@@ -56,9 +56,9 @@ class Runner:
             kw["image_size"] = kw.get("image_size") or 64
             self.env = make_env(task, **kw)
             self.policy = load_policy(policy_spec, self.env)
-        else:  # a checkpoint: render at the policy's own image size unless told otherwise
+        else:  # a checkpoint or a server: render at the policy's own image size unless told otherwise
             self.policy = load_policy(policy_spec, None)
-            kw["image_size"] = kw.get("image_size") or int(getattr(self.policy, "image_size", 64))
+            kw["image_size"] = kw.get("image_size") or int(getattr(self.policy, "image_size", None) or 64)
             self.env = make_env(task, **kw)
         self.task = task
 
@@ -77,6 +77,9 @@ class Runner:
 
     def close(self) -> None:
         self.env.close()
+        close = getattr(self.policy, "close", None)  # a server connection (ws:// spec)
+        if callable(close):
+            close()
 
 
 _RUNNER: Runner | None = None

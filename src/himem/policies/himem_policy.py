@@ -107,6 +107,17 @@ class HiMemPolicy:
         atomic_write_text(path / "norm_stats.json", json.dumps(self.norm_stats))
         return path
 
+    def metadata(self) -> dict[str, Any]:
+        """What a robot (or ``himem serve``'s handshake) needs to feed this policy: cameras, frame size, dims, chunk.
+
+        ``config`` is the full training config, so an evaluation through a server records what it evaluated."""
+        from himem.config import to_dict
+
+        return {"policy": "himem", "cameras": list(self.cameras), "image_size": int(self.image_size),
+                "proprio_dim": int(self.proprio_dim), "action_dim": int(self.model.spec.action_dim), "chunk": int(self.chunk),
+                "n_action_steps": int(self.n_action_steps), "memory": self.model.memory is not None,
+                "fps_hint": "one select_action per control step, as in training", "config": to_dict(self.cfg)}
+
     # ---- episode state ---------------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
         """New episode: empty the bank, the action queue and the ensemble; reseed sampling."""

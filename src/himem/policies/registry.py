@@ -2,6 +2,8 @@
 
 - ``"expert"``: the scripted expert of env's task (it reads the simulator);
 - a directory: ``HiMemPolicy.from_pretrained(dir)`` (a checkpoint or a run directory);
+- ``"ws://host:port"``: a policy served by ``himem serve`` (or any server speaking its protocol), through
+  ``PolicyClient``; each eval worker opens its own connection, so each has its own session on the server;
 - ``"package.module:name"``: ``name(env)`` from an importable module (a class or factory taking the
   env), for policies that live outside himem; eval workers import it by name, so it must be importable
   in a fresh process.
@@ -24,6 +26,18 @@ def load_policy(spec: str, env=None) -> Policy:
         from himem.envs.experts import make_expert
 
         return make_expert(env)
+    if spec.startswith("ws://"):
+        from himem._optional import require
+
+        require("websockets", extra="serve", purpose="a policy served over websockets")
+        require("msgpack", extra="serve", purpose="a policy served over websockets")
+        from himem.serve.client import PolicyClient, RemotePolicyError
+
+        try:
+            return PolicyClient.from_url(spec)
+        except (OSError, TimeoutError, RemotePolicyError) as e:
+            raise ConfigError(f"--policy {spec!r}: cannot reach a policy server there ({type(e).__name__}: {e}); "
+                              "start one with `himem serve --policy RUN/stage3 --port PORT`") from None
     path = Path(spec)
     if path.is_dir():
         from himem.policies.himem_policy import HiMemPolicy  # lazy: torch models load only here
@@ -36,9 +50,10 @@ def load_policy(spec: str, env=None) -> Policy:
         except (ImportError, AttributeError) as e:
             raise ConfigError(f"--policy {spec!r}: cannot import {name!r} from module {mod!r} ({e})") from None
         return factory(env)
-    raise ConfigError(f"--policy {spec!r}: expected 'expert', a checkpoint / run directory that exists, or 'module:factory'")
+    raise ConfigError(f"--policy {spec!r}: expected 'expert', a checkpoint / run directory that exists, 'module:factory' "
+                      "or ws://HOST:PORT")
 
 
 def needs_env(spec: str) -> bool:
     """True when the policy is built from the env (expert, module:factory), so the env is made first."""
-    return spec == "expert" or (":" in spec and not Path(spec).exists())
+    return spec == "expert" or (":" in spec and not spec.startswith("ws://") and not Path(spec).exists())

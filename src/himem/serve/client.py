@@ -29,6 +29,27 @@ class PolicyClient:
         self.timeout = timeout
         self.last_timing: dict[str, float] = {}
 
+    @classmethod
+    def from_url(cls, url: str, timeout: float = 30.0) -> PolicyClient:
+        """``ws://host:port`` -> a connected client (the form ``himem eval --policy`` takes)."""
+        from urllib.parse import urlparse
+
+        u = urlparse(url)
+        if u.scheme != "ws" or not u.hostname or u.port is None:
+            raise RemotePolicyError(f"policy server address {url!r}: expected ws://HOST:PORT (e.g. ws://127.0.0.1:8000)")
+        return cls(u.hostname, u.port, timeout=timeout)
+
+    @property
+    def image_size(self) -> int | None:
+        """The frame side the served policy expects (from its metadata; None if it did not say)."""
+        s = self.metadata.get("image_size")
+        return int(s) if s is not None else None
+
+    def config_dict(self) -> dict[str, Any]:
+        """The served policy's config as its metadata gives it (``config``), else the metadata itself."""
+        cfg = self.metadata.get("config")
+        return dict(cfg) if isinstance(cfg, dict) else {"remote_metadata": dict(self.metadata)}
+
     def _call(self, msg: dict) -> dict:
         t0 = time.perf_counter()
         self.ws.send(packb(msg))

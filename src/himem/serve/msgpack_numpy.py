@@ -19,7 +19,8 @@ def _default(obj: Any) -> Any:
 
 def _hook(obj: dict) -> Any:
     if b"__ndarray__" in obj:
-        return np.frombuffer(obj[b"data"], dtype=np.dtype(obj[b"dtype"])).reshape(obj[b"shape"])
+        # a writable copy: frombuffer over the message's bytes is read-only, which torch.from_numpy warns about
+        return np.frombuffer(obj[b"data"], dtype=np.dtype(obj[b"dtype"])).reshape(obj[b"shape"]).copy()
     return obj
 
 
