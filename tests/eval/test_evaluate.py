@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import typing
 import json
 import os
+import typing
 
 import numpy as np
 import pytest
