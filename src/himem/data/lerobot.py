@@ -196,8 +196,9 @@ class LeRobotDataset:
             return np.asarray(vals).reshape(n, -1) if n else np.zeros((0, 0))
         return np.asarray(col.to_numpy(zero_copy_only=False)).reshape(n, 1)
 
-    def _video_frames(self, ep: int, key: str, T: int) -> np.ndarray:
-        """(T, H, W, 3) uint8 frames of video feature ``key`` for episode ``ep`` (decoded with PyAV)."""
+    def _video_frames(self, ep: int, key: str, T: int, size: tuple[int, int] | None = None) -> np.ndarray:
+        """(T, H, W, 3) uint8 frames of video feature ``key`` for episode ``ep`` (decoded with PyAV), each resized to
+        ``size`` as it is decoded (a long 640 x 480 episode never sits in memory at full size)."""
         av = require("av", "lerobot", "decoding LeRobot videos")
         row = self.episodes[ep]
         chunks = int(self.info.get("chunks_size", 1000))
@@ -234,6 +235,8 @@ class LeRobotDataset:
                     if i >= T:
                         break
                     img = frame.to_ndarray(format="rgb24")
+                    if size is not None:
+                        img = resize_frames(img[None], size)[0]
                     if out is None:
                         out = np.zeros((T, *img.shape), np.uint8)
                     out[i] = img
@@ -247,7 +250,7 @@ class LeRobotDataset:
                             f"in {path} at {fps:g} fps from {t0:.3f} s; the video and meta/episodes disagree (download again)")
         return out
 
-    def _image_frames(self, table, ep: int, key: str) -> np.ndarray:
+    def _image_frames(self, table, ep: int, key: str, size: tuple[int, int] | None = None) -> np.ndarray:
         """(T, H, W, 3) uint8 frames of an image feature stored in the parquet rows (PNG/JPEG bytes or paths)."""
         import io
 
@@ -262,7 +265,8 @@ class LeRobotDataset:
                     img = Image.open(self.root / cell["path"])
                 else:
                     raise ValueError(f"cell is {type(cell).__name__}, expected {{bytes, path}}")
-                frames.append(np.asarray(img.convert("RGB"), np.uint8))
+                rgb = np.asarray(img.convert("RGB"), np.uint8)
+                frames.append(resize_frames(rgb[None], size)[0] if size is not None else rgb)
             except Exception as e:  # noqa: BLE001 - any decoding failure becomes one line naming the frame
                 raise DataError(f"LeRobot dataset {self.root}: episode {ep}, camera {key!r}, frame {t}: cannot decode the "
                                 f"image ({type(e).__name__}: {e}); download the dataset again") from None
@@ -291,8 +295,7 @@ class LeRobotDataset:
         images = {}
         for name, key in cams.items():
             kind = self.features[key]["dtype"]
-            frames = self._video_frames(ep, key, T) if kind == "video" else self._image_frames(table, ep, key)
-            images[name] = resize_frames(frames, m.size) if m.size else frames
+            images[name] = self._video_frames(ep, key, T, m.size) if kind == "video" else self._image_frames(table, ep, key, m.size)
         used = {m.state_key, m.action_key, *cams.values(), *BOOKKEEPING}
         extras = {}
         for key in table.column_names:
