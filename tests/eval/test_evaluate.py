@@ -175,37 +175,17 @@ class HoldStill:
 
 def test_policy_served_over_websockets_is_evaluated(tmp_path):
     """--policy ws://HOST:PORT: each worker gets its own session; frame size and config come from the handshake."""
-    import asyncio
-    import threading
-
     pytest.importorskip("websockets")
     from himem.eval import evaluate
     from himem.serve.server import PolicyServer
 
     meta = {"image_size": 24, "config": {"kind": "hold_still"}}
-    srv = PolicyServer(HoldStill, metadata=meta, port=0)
-    loop, ready, box = asyncio.new_event_loop(), asyncio.Event(), {}
-
-    def serve():
-        asyncio.set_event_loop(loop)
-        box["stop"] = asyncio.Event()
-        loop.run_until_complete(srv.serve_async(ready=ready, stop=box["stop"]))
-
-    th = threading.Thread(target=serve, daemon=True)
-    th.start()
-    for _ in range(200):
-        if ready.is_set():
-            break
-        threading.Event().wait(0.02)
-    try:
+    with PolicyServer(HoldStill, metadata=meta, port=0) as srv:
         res = evaluate(f"ws://127.0.0.1:{srv.port}", "press_single_button", 3, workers=1, progress=False)
         assert res["env"]["image_size"] == 24 and res["policy_config"] == {"kind": "hold_still"}
         assert res["success_rate"] == 0.0 and HoldStill.seeds == [1_000_000, 1_000_001, 1_000_002]
         assert srv.sessions == 1
         two = evaluate(f"ws://127.0.0.1:{srv.port}", "press_single_button", 2, workers=2, progress=False)
         assert two["episodes"] == 2 and srv.sessions == 3  # one more connection per worker
-    finally:
-        loop.call_soon_threadsafe(box["stop"].set)
-        th.join(timeout=5)
     with pytest.raises(ConfigError, match="cannot reach a policy server"):
         evaluate(f"ws://127.0.0.1:{srv.port}", "press_single_button", 1, workers=1, progress=False)

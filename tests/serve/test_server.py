@@ -1,7 +1,5 @@
 """The websocket policy server: handshake, per-connection sessions, reset, errors, health, timing."""
 
-import asyncio
-import threading
 import urllib.request
 
 import numpy as np
@@ -33,25 +31,8 @@ class CountingPolicy:
 
 @pytest.fixture()
 def server():
-    srv = PolicyServer(CountingPolicy, metadata={"action_dim": 2}, port=0)
-    loop = asyncio.new_event_loop()
-    ready, stop = asyncio.Event(), None
-
-    def run():
-        nonlocal stop
-        asyncio.set_event_loop(loop)
-        stop = asyncio.Event()
-        loop.run_until_complete(srv.serve_async(ready=ready, stop=stop))
-
-    th = threading.Thread(target=run, daemon=True)
-    th.start()
-    for _ in range(200):
-        if ready.is_set():
-            break
-        threading.Event().wait(0.02)
-    yield srv
-    loop.call_soon_threadsafe(stop.set)
-    th.join(timeout=5)
+    with PolicyServer(CountingPolicy, metadata={"action_dim": 2}, port=0) as srv:
+        yield srv
 
 
 def test_msgpack_numpy_round_trip():

@@ -78,3 +78,43 @@ class PolicyServer:
 
     def serve_forever(self) -> None:
         asyncio.run(self.serve_async())
+
+    def start(self, timeout: float = 10.0) -> PolicyServer:
+        """Serve from a background thread (tests, notebooks, an eval beside the server); returns once the port is
+        bound (``self.port`` is then the real one, also for ``port=0``). ``stop()`` ends it."""
+        import threading
+
+        loop, ready = asyncio.new_event_loop(), threading.Event()
+        self._loop, self._stop = loop, None
+
+        def run() -> None:
+            asyncio.set_event_loop(loop)
+            bound, self._stop = asyncio.Event(), asyncio.Event()
+
+            async def main() -> None:
+                task = asyncio.ensure_future(self.serve_async(ready=bound, stop=self._stop))
+                await bound.wait()
+                ready.set()
+                await task
+
+            loop.run_until_complete(main())
+
+        self._thread = threading.Thread(target=run, name="himem-policy-server", daemon=True)
+        self._thread.start()
+        if not ready.wait(timeout):
+            raise RuntimeError(f"policy server on {self.host}:{self.port} did not start within {timeout:g} s")
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """End a server started with ``start()``."""
+        if getattr(self, "_thread", None) is None:
+            return
+        self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(timeout)
+        self._thread = None
+
+    def __enter__(self) -> PolicyServer:  # noqa: PYI034 - typing.Self needs Python 3.11; we support 3.10
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
