@@ -54,6 +54,7 @@ def _png(img: np.ndarray) -> bytes:
 
 
 def make_episodes(lengths=(12, 9, 15), size=64, P=3, A=2, seed=0):
+    """Episodes of a ``size`` px video camera (front) and a ``size // 2`` px image camera (wrist)."""
     eps = []
     for i, T in enumerate(lengths):
         rng = np.random.default_rng(seed + i)
