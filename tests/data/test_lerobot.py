@@ -136,6 +136,9 @@ def test_cli_lists_and_imports(dataset, tmp_path, capsys):
     assert listed["cameras"]["front"] == FRONT and listed["features"][ACTION]["shape"] == [2]
     assert cli(["import-lerobot", str(root), "--out", str(tmp_path / "s"), "--size", "32", "--episodes", "0:2", "--no-progress"]) == 0
     assert json.loads(capsys.readouterr().out)["written"] == 2
+    assert cli(["store", "info", str(tmp_path / "s")]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["episodes"] == 2 and info["source"]["lerobot"]["root"] == str(root.resolve())
     assert cli(["import-lerobot", str(root), "--out", str(tmp_path / "s"), "--episodes", "0:x"]) == 1
     assert "expected A:B" in capsys.readouterr().err
 

@@ -26,6 +26,7 @@ def main(args: argparse.Namespace) -> int:
             "mean_length": (sum(lengths) / len(lengths)) if lengths else 0.0,
             "cameras": s.cameras, "proprio_dim": s.proprio_dim, "action_dim": s.action_dim,
             "tasks": s.task_counts(), "fingerprint": s.fingerprint(),
+            "source": s.meta.get("info", {}),  # e.g. the LeRobot dataset and mapping an import came from
         }
         print(json.dumps(summary, indent=2))
         return 0
