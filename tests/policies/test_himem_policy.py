@@ -173,9 +173,7 @@ def test_metadata_names_what_a_robot_must_send():
         pol = make_policy(enabled=enabled)
         m = pol.metadata()
         assert m["memory"] is enabled
-    m = make_policy().metadata()
-    pol = make_policy()
-    assert m["cameras"] == pol.cameras and m["image_size"] == pol.image_size and m["chunk"] == pol.chunk
-    assert m["action_dim"] == pol.model.spec.action_dim and m["proprio_dim"] == pol.proprio_dim
-    assert m["config"]["data"]["cameras"] == pol.cameras
-    _json.dumps(m)
+        assert m["cameras"] == pol.cameras and m["image_size"] == pol.image_size and m["chunk"] == pol.chunk
+        assert m["action_dim"] == pol.model.spec.action_dim and m["proprio_dim"] == pol.proprio_dim
+        assert m["config"]["data"]["cameras"] == pol.cameras
+        _json.dumps(m)

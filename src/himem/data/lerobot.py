@@ -35,7 +35,13 @@ from himem.data.schema import Episode
 from himem.errors import DataError
 
 INFO_PATH = "meta/info.json"
-BOOKKEEPING = ("index", "episode_index", "frame_index", "timestamp")  # per-frame columns the mapping consumes
+BOOKKEEPING = ("index", "episode_index", "frame_index", "timestamp")  # per-frame columns kept out of extras
+DEFAULT_PATHS = {  # info.json's data_path / video_path when it has none
+    ("v3.0", "data"): "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+    ("v3.0", "video"): "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+    ("v2.1", "data"): "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+    ("v2.1", "video"): "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+}
 FIX_ROOT = "pass the folder that holds meta/info.json, data/ and videos/ (e.g. huggingface-cli download --repo-type dataset REPO --local-dir ROOT)"
 
 
@@ -156,17 +162,27 @@ class LeRobotDataset:
                             f"its features are {sorted(feats)}")
 
     # ---- one episode -------------------------------------------------------------------------------------------
+    def _file(self, kind: str, ep: int, key: str | None = None) -> Path:
+        """Where episode ``ep``'s rows (``kind`` "data") or its video ``key`` (``kind`` "video") lie: info.json's path
+        template, filled from meta/episodes (v3.0: ``data/...`` or ``videos/<key>/...`` chunk and file index) or from
+        the episode index (v2.1: one file per episode)."""
+        tmpl = self.info.get(f"{kind}_path", DEFAULT_PATHS[self.version, kind])
+        if self.version == "v3.0":
+            prefix = "data" if kind == "data" else f"videos/{key}"
+            row = self.episodes[ep]
+            try:
+                fields = {"chunk_index": int(row[f"{prefix}/chunk_index"]), "file_index": int(row[f"{prefix}/file_index"])}
+            except KeyError as e:
+                raise DataError(f"LeRobot dataset {self.root}: episode {ep}: meta/episodes has no {e.args[0]!r}; "
+                                "download the dataset again") from None
+        else:
+            fields = {"episode_chunk": ep // int(self.info.get("chunks_size", 1000)), "episode_index": ep}
+        return self.root / tmpl.format(video_key=key, **fields)
+
     def _frames_table(self, ep: int):
         """The episode's per-frame rows (a pyarrow table sorted by frame_index)."""
         pq = _pq()
-        row = self.episodes[ep]
-        chunks = int(self.info.get("chunks_size", 1000))
-        if self.version == "v3.0":
-            tmpl = self.info.get("data_path", "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
-            path = self.root / tmpl.format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
-        else:
-            tmpl = self.info.get("data_path", "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet")
-            path = self.root / tmpl.format(episode_chunk=ep // chunks, episode_index=ep)
+        path = self._file("data", ep)
         if not path.is_file():
             raise DataError(f"LeRobot dataset {self.root}: episode {ep}: its data file {path} is missing; download the dataset again")
         if self._table_cache is None or self._table_cache[0] != path:  # v3 files hold many episodes: read each once
@@ -200,21 +216,14 @@ class LeRobotDataset:
         """(T, H, W, 3) uint8 frames of video feature ``key`` for episode ``ep`` (decoded with PyAV), each resized to
         ``size`` as it is decoded (a long 640 x 480 episode never sits in memory at full size)."""
         av = require("av", "lerobot", "decoding LeRobot videos")
-        row = self.episodes[ep]
-        chunks = int(self.info.get("chunks_size", 1000))
+        path = self._file("video", ep, key)
+        t0 = 0.0  # v2.1: one video per episode; v3.0: the episode starts at from_timestamp of a shared file
         if self.version == "v3.0":
-            tmpl = self.info.get("video_path", "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
             try:
-                path = self.root / tmpl.format(video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]),
-                                               file_index=int(row[f"videos/{key}/file_index"]))
-                t0 = float(row[f"videos/{key}/from_timestamp"])
+                t0 = float(self.episodes[ep][f"videos/{key}/from_timestamp"])
             except KeyError as e:
-                raise DataError(f"LeRobot dataset {self.root}: episode {ep}: meta/episodes has no {e.args[0]!r} for video "
-                                f"{key!r}; download the dataset again") from None
-        else:
-            tmpl = self.info.get("video_path", "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
-            path = self.root / tmpl.format(episode_chunk=ep // chunks, video_key=key, episode_index=ep)
-            t0 = 0.0
+                raise DataError(f"LeRobot dataset {self.root}: episode {ep}: meta/episodes has no {e.args[0]!r}; "
+                                "download the dataset again") from None
         if not path.is_file():
             raise DataError(f"LeRobot dataset {self.root}: episode {ep}, camera {key!r}: video {path} is missing; "
                             "download the dataset's videos too")
