@@ -27,8 +27,11 @@ install: venv
 quickstart: install
 	$(PY) -m himem.cli.main quickstart --out runs/quickstart
 
+# openpi's stock client (the wire-compatibility test drives `himem serve` with it) declares numpy<2 but runs on numpy 2:
+# it goes in without its declared dependencies, beside the one it uses (dm-tree).
 install-test: venv
-	$(PY) -m pip install -q -c constraints.txt -e ".[$(TEST_EXTRAS)]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[$(TEST_EXTRAS)]" dm-tree
+	$(PY) -m pip install -q -c constraints.txt --no-deps openpi-client
 
 test: install-test
 	$(PY) -m pytest -q

@@ -23,7 +23,6 @@ exp(-m i)-weighted average of all chunks' predictions for the current step (i = 
 from __future__ import annotations
 
 import json
-from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ import torch
 
 from himem import constants as C
 from himem.errors import ConfigError, DataError
+from himem.policies.action_queue import ActionQueue
 
 
 def _config_from_dict(d: dict):
@@ -94,6 +94,13 @@ class HiMemPolicy:
         kwargs.setdefault("seed", cfg.seed)
         return cls(model, cfg, stats, device=device, **kwargs)
 
+    def new_session(self) -> HiMemPolicy:
+        """Another policy over the same weights, with its own episode state (bank, queue, step): one per server
+        connection. The weights are the ones loaded here, so a checkpoint written or removed later changes nothing."""
+        return type(self)(self.model, self.cfg, self.norm_stats, n_action_steps=self.n_action_steps,
+                          temporal_ensemble=self.temporal_ensemble, update_memory=self.update_memory,
+                          device=str(self.device), seed=self._seed)
+
     def save_pretrained(self, path: str | Path) -> Path:
         """Write model.safetensors, config.json and norm_stats.json into ``path`` (atomic files)."""
         from himem.config import to_dict
@@ -116,17 +123,18 @@ class HiMemPolicy:
         return {"policy": "himem", "cameras": list(self.cameras), "image_size": int(self.image_size),
                 "proprio_dim": int(self.proprio_dim), "action_dim": int(self.model.spec.action_dim), "chunk": int(self.chunk),
                 "n_action_steps": int(self.n_action_steps), "memory": self.model.memory is not None,
-                "fps_hint": "one select_action per control step, as in training", "config": to_dict(self.cfg)}
+                "action_horizon": int(self.chunk), "temporal_ensemble": self.temporal_ensemble,
+                "update_memory": self.update_memory,
+                "fps_hint": "one observation per control step, as in training", "config": to_dict(self.cfg)}
 
     # ---- episode state ---------------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
         """New episode: empty the bank, the action queue and the ensemble; reseed sampling."""
         self.state = self.model.init_state(1, device=self.device)
-        self.queue: deque[np.ndarray] = deque()
-        self._ensemble: list[tuple[int, np.ndarray]] = []  # (step the chunk was predicted at, (K, A) actions)
-        self.t = 0
+        self.actions = ActionQueue(self.chunk, self.n_action_steps, self.temporal_ensemble,
+                                   query_every_step=self.update_memory == "every_step")
+        self.t = 0  # model steps this episode
         self._last_info: dict[str, Any] = {}
-        self._new_chunk = True
         self.bank_size_log: list[int] = []
         self.generator = torch.Generator(device=self.device).manual_seed(self._seed if seed is None else int(seed))
 
@@ -137,6 +145,7 @@ class HiMemPolicy:
         for key in ("images", "proprio"):
             if key not in obs:
                 raise DataError(f"observation: missing {key!r}; expected keys images, proprio, instruction")
+        self._check_obs(obs)
         images = images_to_tensor(obs["images"], self.cameras, self.image_size)  # (V, 3, S, S)
         proprio = self.normalizer.normalize(C.PROPRIO, check_proprio(obs["proprio"], self.proprio_dim))
         return {
@@ -144,6 +153,26 @@ class HiMemPolicy:
             C.OBS_PROPRIO: torch.as_tensor(np.asarray(proprio, np.float32), device=self.device)[None, None],  # (1, 1, P)
             C.OBS_INSTRUCTION: [str(obs.get("instruction", ""))],
         }
+
+    def _check_obs(self, obs: dict[str, Any]) -> None:
+        """One step's observation, as a robot or a client sends it: each frame (H, W, 3) uint8 with sides of at least
+        a quarter of the policy's (smaller ones would be upsampled into a blur the policy never saw), proprio (P,)."""
+        if not isinstance(obs["images"], dict):
+            raise DataError(f"observation 'images': expected a dict camera -> (H, W, 3) uint8, got {type(obs['images']).__name__}")
+        least = max(2, self.image_size // 4)
+        for cam in self.cameras:
+            a = np.asarray(obs["images"].get(cam)) if cam in obs["images"] else None
+            if a is None:
+                continue  # images_to_tensor names the missing camera
+            if a.ndim != 3 or a.shape[-1] != 3 or a.dtype != np.uint8:
+                raise DataError(f"observation 'images[{cam!r}]': expected one (H, W, 3) uint8 frame, got shape {a.shape} "
+                                f"{a.dtype}; send one RGB frame per camera per step")
+            if min(a.shape[:2]) < least:
+                raise DataError(f"observation 'images[{cam!r}]': a {a.shape[0]}x{a.shape[1]} frame; the policy sees "
+                                f"{self.image_size}x{self.image_size} and takes frames of at least {least} px a side")
+        p = np.asarray(obs["proprio"])
+        if p.ndim != 1:
+            raise DataError(f"observation 'proprio': expected one ({self.proprio_dim},) state vector, got shape {p.shape}")
 
     @torch.no_grad()
     def _model_step(self, obs: dict[str, Any]) -> np.ndarray:
@@ -173,28 +202,20 @@ class HiMemPolicy:
         return chunk
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
-        """One (A,) action for the current step (from the chunk queue or the temporal ensemble)."""
-        t = self.t
-        if self.temporal_ensemble is not None:
-            self._ensemble.append((t, self.predict_action_chunk(obs)))
-            self._ensemble = [(s, c) for s, c in self._ensemble if t - s < self.chunk]
-            preds = np.stack([c[t - s] for s, c in self._ensemble])  # oldest first
-            w = np.exp(-self.temporal_ensemble * np.arange(len(preds)))
-            return (preds * (w / w.sum())[:, None]).sum(0).astype(np.float32)
-        self._new_chunk = not self.queue
-        if not self.queue:
-            chunk = self.predict_action_chunk(obs)
-            self.queue.extend(chunk[: self.n_action_steps])
-        elif self.update_memory == "every_step":
-            self.predict_action_chunk(obs)  # keep the bank exactly as in training; the chunk itself is not used
-        else:
-            self.t += 1
-        return self.queue.popleft()
+        """One (A,) action for the current step (from the chunk queue or the temporal ensemble; ``ActionQueue``)."""
+        return self.actions.act(lambda: self.predict_action_chunk(obs))
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        """openpi's policy call, as ``himem serve`` answers it: one model step -> ``{"actions": (K, A)}``.
+
+        A client that sends every control step and executes through an ``ActionQueue`` built from ``metadata()``
+        (``PolicyClient`` does) gets exactly ``select_action``'s actions."""
+        return {"actions": self.predict_action_chunk(obs)}
 
     def step_info(self) -> dict[str, Any]:
         """What the last ``select_action`` did (for overlays and traces): gates, write, bank size, boundary."""
         info = dict(getattr(self, "_last_info", {}))
-        info["new_chunk"] = bool(getattr(self, "_new_chunk", True))
+        info["new_chunk"] = bool(self.actions.new_chunk)
         return info
 
     # ---- inspection ------------------------------------------------------------------------------------------------

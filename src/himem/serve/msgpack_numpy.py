@@ -1,4 +1,11 @@
-"""msgpack with numpy arrays (dtype, shape, raw bytes), the wire format of server and client."""
+"""msgpack with numpy arrays in openpi's encoding, the wire format of ``himem serve`` and every client.
+
+An array travels as ``{b"__ndarray__": True, b"data": raw bytes, b"dtype": dtype.str, b"shape": [...]}`` and a numpy
+scalar as ``{b"__npgeneric__": True, b"data": value, b"dtype": dtype.str}``, exactly as ``openpi_client.msgpack_numpy``
+writes them, so a stock openpi client and this module read each other's frames. Object, void and complex dtypes are
+refused (openpi refuses them too; nothing falls back to pickle). Decoded arrays are writable copies: a view over the
+message's bytes is read-only, which torch warns about on every frame.
+"""
 
 from __future__ import annotations
 
@@ -6,21 +13,41 @@ from typing import Any
 
 import numpy as np
 
+_REFUSED_KINDS = "VOc"
+
 
 def _default(obj: Any) -> Any:
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in _REFUSED_KINDS:
+        raise TypeError(f"cannot send numpy data of dtype {obj.dtype} (object, void and complex dtypes are refused)")
     if isinstance(obj, np.ndarray):
-        if obj.dtype.kind in "OUSV":
-            raise TypeError(f"cannot send numpy arrays of dtype {obj.dtype}")
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str, b"shape": list(obj.shape)}
+        if obj.dtype.kind in "US":
+            raise TypeError(f"cannot send numpy arrays of dtype {obj.dtype}; send a list of str instead")
+        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
+                b"shape": list(obj.shape)}
     if isinstance(obj, np.generic):
-        return obj.item()
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
     raise TypeError(f"cannot serialize {type(obj).__name__}")
 
 
+def _field(obj: dict, key: str) -> Any:
+    for k in (key.encode(), key):
+        if k in obj:
+            return obj[k]
+    raise ValueError(f"a numpy array or scalar in this frame has no {key!r} field")
+
+
 def _hook(obj: dict) -> Any:
-    if b"__ndarray__" in obj:
-        # a writable copy: frombuffer over the message's bytes is read-only, which torch.from_numpy warns about
-        return np.frombuffer(obj[b"data"], dtype=np.dtype(obj[b"dtype"])).reshape(obj[b"shape"]).copy()
+    if b"__ndarray__" in obj or "__ndarray__" in obj:
+        dtype = np.dtype(_field(obj, "dtype"))
+        if dtype.kind in _REFUSED_KINDS:
+            raise ValueError(f"refused an array of dtype {dtype} (object, void and complex dtypes are not accepted)")
+        data, shape = _field(obj, "data"), tuple(int(s) for s in _field(obj, "shape"))
+        n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if len(data) != n:
+            raise ValueError(f"array of shape {shape} and dtype {dtype} needs {n} bytes, the frame holds {len(data)}")
+        return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+    if b"__npgeneric__" in obj or "__npgeneric__" in obj:
+        return np.dtype(_field(obj, "dtype")).type(_field(obj, "data"))
     return obj
 
 
@@ -33,18 +60,4 @@ def packb(obj: Any) -> bytes:
 def unpackb(data: bytes) -> Any:
     import msgpack
 
-    return _decode(msgpack.unpackb(data, raw=True, object_hook=_hook))
-
-
-def _decode(obj: Any) -> Any:
-    """Keys and strings come back as bytes with raw=True (needed for the ndarray marker); decode them."""
-    if isinstance(obj, dict):
-        return {(k.decode() if isinstance(k, bytes) else k): _decode(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_decode(v) for v in obj]
-    if isinstance(obj, bytes):
-        try:
-            return obj.decode()
-        except UnicodeDecodeError:
-            return obj
-    return obj
+    return msgpack.unpackb(data, raw=False, object_hook=_hook, strict_map_key=False)
