@@ -12,6 +12,11 @@ run never leaves a half checkpoint where a reader (or ``--resume``) would find i
         train_state.json        step, data position, optimizer hyper-parameters, numpy/python RNG
         <artifact>.safetensors  extra weights (e.g. Stage I's frozen flow decoder)
     RUN_DIR/checkpoints/LATEST  name of the newest complete checkpoint
+
+``train_state.json`` also records what ``--resume`` checks (``himem.train.resume``): the effective TrainConfig
+(``train``) and the data the run trains on (``inputs``: store fingerprint, episode lists). A checkpoint a disk
+or a copy left incomplete is ``damaged`` (a missing file, JSON that does not parse, a safetensors file shorter than
+its header says); ``--resume`` skips it for the newest intact one.
 """
 
 from __future__ import annotations
@@ -52,7 +57,58 @@ def load_safetensors(path: str | os.PathLike, device: str = "cpu") -> dict[str, 
     try:
         return load_file(str(path), device=device)
     except Exception as e:  # noqa: BLE001 (any safetensors failure becomes the named error)
-        raise DataError(f"checkpoint file {path} is corrupt ({type(e).__name__}: {e}); delete it and retrain or resume from an older checkpoint") from None
+        raise DataError(f"checkpoint file {path} is corrupt ({type(e).__name__}: {e}); delete its directory {path.parent} "
+                        "(`--resume` then continues from the newest intact checkpoint) or retrain") from None
+
+
+# what every checkpoint directory holds (artifacts come on top), and the train_state.json keys a resume reads
+CHECKPOINT_FILES = ("model.safetensors", "optimizer.safetensors", "rng.safetensors", "config.json", "norm_stats.json",
+                    "train_state.json")
+TRAIN_STATE_KEYS = ("step", "epoch", "offset", "optim", "sched_last_epoch", "numpy_rng", "python_rng")
+
+
+def checkpoint_step(path: str | os.PathLike) -> int | None:
+    """The step of a ``step_NNNNNN`` directory name (None for any other name)."""
+    name = Path(path).name
+    return int(name[5:]) if name.startswith("step_") and name[5:].isdigit() else None
+
+
+def checkpoints(run_dir: str | os.PathLike) -> list[Path]:
+    """Every ``step_*`` checkpoint directory of a run directory, newest (highest step) first."""
+    d = Path(run_dir) / CKPT_DIR
+    found = [x for x in d.glob("step_*") if x.is_dir() and checkpoint_step(x) is not None] if d.is_dir() else []
+    return sorted(found, key=checkpoint_step, reverse=True)
+
+
+def damage(ckpt_dir: str | os.PathLike) -> str | None:
+    """Why a checkpoint directory cannot be resumed from (one phrase), or None when it is intact.
+
+    Structural checks only, cheap enough to run on every checkpoint: each file exists, each JSON file parses
+    (train_state.json with its keys), and each safetensors header parses and covers its file, which is what a
+    truncated file fails. Tensor bytes are not read.
+    """
+    from safetensors import safe_open
+
+    c = Path(ckpt_dir)
+    for name in CHECKPOINT_FILES:
+        if not (c / name).is_file():
+            return f"{name} is missing"
+    for name in ("config.json", "norm_stats.json", "train_state.json"):
+        try:
+            data = json.loads((c / name).read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            return f"{name} is truncated or corrupt ({type(e).__name__}: {e})"
+        if name == "train_state.json":
+            missing = [k for k in TRAIN_STATE_KEYS if not isinstance(data, dict) or k not in data]
+            if missing:
+                return f"train_state.json lacks {missing[0]!r}"
+    for f in sorted(c.glob("*.safetensors")):
+        try:
+            with safe_open(str(f), "pt"):
+                pass
+        except Exception as e:  # noqa: BLE001 (any safetensors failure means this file cannot be loaded)
+            return f"{f.name} is truncated or corrupt ({e})"
+    return None
 
 
 def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:

@@ -6,11 +6,14 @@ gradient accumulation and clipping, bf16 autocast on CUDA, DDP/FSDP under ``torc
 resumable seeded data order, TensorBoard scalars, a tqdm bar, and atomic checkpoints.
 
 Resuming restores weights, optimizer, schedule, RNG states and the data position, so a run killed
-after step n and resumed produces the same losses as one that never stopped.
+after step n and resumed produces the same losses as one that never stopped. It starts from the newest intact
+checkpoint and refuses one whose config, seed or data differ from this run's unless the caller accepts the
+changes (``himem.train.resume``); weights of another shape are a named error, not load_state_dict's.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -27,6 +30,7 @@ from torch.utils.data import DataLoader, Dataset, default_collate
 
 from himem.config.train import TrainConfig
 from himem.train import checkpoint as ckpt
+from himem.train import resume as rs
 
 
 # ---- distributed -----------------------------------------------------------------------------
@@ -136,7 +140,12 @@ class Trainer:
         extra_artifacts: dict[str, dict[str, torch.Tensor]] | Callable[[], dict[str, dict[str, torch.Tensor]]] | None = None,
         progress: bool = True,
         desc: str = "train",
+        inputs: dict[str, Any] | None = None,
+        resume_rules: rs.ResumeRules | None = None,
     ):
+        # inputs: what the data is (store fingerprint, episode lists), recorded so a resume can refuse other data;
+        # resume_rules: which config sections a resume must find unchanged (himem.train.resume)
+        self.inputs, self.resume_rules = dict(inputs or {}), resume_rules or rs.ResumeRules()
         self.cfg, self.run_dir, self.seed = cfg, Path(run_dir), seed
         self.full_config, self.norm_stats = full_config, norm_stats
         self.dataset, self.collate_fn = dataset, collate_fn or default_collate
@@ -244,6 +253,8 @@ class Trainer:
                 "python_rng": json.loads(json.dumps(random.getstate(), default=list)),
                 "world_size": self.world,
                 "seed": self.seed,
+                "train": dataclasses.asdict(self.cfg),  # the effective TrainConfig, compared on resume
+                "inputs": self.inputs,
             }
             arts = self.extra_artifacts() if callable(self.extra_artifacts) else self.extra_artifacts
             config = dict(self.full_config)
@@ -254,19 +265,25 @@ class Trainer:
             dist.barrier()
         return path
 
-    def load(self, path: Path) -> None:
+    def load(self, point: rs.ResumePoint | Path) -> None:
+        """Restore weights, optimizer, schedule, data position and RNG states from a checkpoint."""
+        if not isinstance(point, rs.ResumePoint):
+            point = rs.read(point)
+        path, ts = point.path, point.train_state
         state = ckpt.load_safetensors(path / "model.safetensors")
         if self.world > 1 and self.cfg.distributed == "fsdp":
             from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict
 
             set_model_state_dict(self.model, state, options=StateDictOptions(full_state_dict=True))
         else:
+            rs.check_state(self.module.state_dict(), state, point, self.full_config, self.desc)  # shapes: a named error
             self.module.load_state_dict(state)
-        ts = json.loads((path / "train_state.json").read_text())
         self._load_optim(ckpt.load_safetensors(path / "optimizer.safetensors"), ts["optim"])
         self.sched.last_epoch = ts["sched_last_epoch"]
-        for g, base in zip(self.opt.param_groups, self.sched.base_lrs):
-            g["lr"] = base * lr_factor(self.sched.last_epoch, self.cfg)
+        # hyper-parameters come from this run's config (the saved ones differ only in a resume that accepted changes)
+        for i, (g, base) in enumerate(zip(self.opt.param_groups, self.sched.base_lrs)):
+            g["lr"], g["initial_lr"], g["betas"] = base * lr_factor(self.sched.last_epoch, self.cfg), base, tuple(self.cfg.betas)
+            g["weight_decay"] = self.cfg.weight_decay if i == 0 else 0.0
         self.step = ts["step"]
         self.batches.epoch, self.batches.offset = ts["epoch"], ts["offset"]
         rng = ckpt.load_safetensors(path / "rng.safetensors")
@@ -278,6 +295,13 @@ class Trainer:
         p = ts["python_rng"]
         random.setstate((p[0], tuple(p[1]), p[2]))
 
+    def resume_point(self, allow_changes: bool = False) -> rs.ResumePoint | None:
+        """The newest intact checkpoint of this run, checked against this Trainer's config, seed, ranks, inputs
+        and norm stats (``himem.train.resume.open_resume``); None when there is none yet."""
+        return rs.open_resume(self.run_dir, config=self.full_config, train=self.cfg, rules=self.resume_rules, seed=self.seed,
+                              world=self.world, inputs=self.inputs, norm_stats=self.norm_stats,
+                              allow_changes=allow_changes, desc=self.desc)
+
     def close(self) -> None:
         """Release the distributed wrapper (call before ``dist.destroy_process_group()``)."""
         import gc
@@ -286,19 +310,20 @@ class Trainer:
         gc.collect()
 
     # ---- loop ------------------------------------------------------------------------------
-    def fit(self, resume: bool = False, stop_at: int | None = None) -> Path:
-        """Train to ``cfg.steps`` (resuming from the newest checkpoint if ``resume``).
+    def fit(self, resume: bool | rs.ResumePoint = False, stop_at: int | None = None, allow_changes: bool = False) -> Path:
+        """Train to ``cfg.steps`` (resuming from the newest intact checkpoint if ``resume``).
 
-        ``stop_at`` stops early after that step with a checkpoint, as an interruption would;
-        Ctrl-C also writes a checkpoint before exiting, so ``--resume`` loses nothing.
+        ``resume`` may be a ResumePoint a stage already checked (it chose its data from it); ``True`` checks
+        here and refuses a checkpoint this run differs from unless ``allow_changes``. ``stop_at`` stops early
+        after that step with a checkpoint, as an interruption would; Ctrl-C also writes a checkpoint before
+        exiting, so ``--resume`` loses nothing.
         """
         cfg = self.cfg
-        if resume:
-            last = ckpt.latest_checkpoint(self.run_dir)
-            if last is not None:
-                self.load(last)
+        point = resume if isinstance(resume, rs.ResumePoint) else self.resume_point(allow_changes) if resume else None
+        if point is not None:
+            self.load(point)
         if self.step >= cfg.steps:
-            return ckpt.latest_checkpoint(self.run_dir)
+            return point.path if point is not None else ckpt.latest_checkpoint(self.run_dir)
         # A private generator: creating the iterator must not draw from the global RNG (resume exactness).
         loader = DataLoader(self.dataset, batch_sampler=self.batches, num_workers=0, collate_fn=self.collate_fn,
                             generator=torch.Generator().manual_seed(self.seed))
