@@ -193,13 +193,18 @@ def colour_accuracy(model: GroundingModel, ds: GroundingFrames, batch: int = 256
 
 
 def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps: list[int], val_eps: list[int],
-           resume: bool = False, progress: bool = True) -> dict:
-    """Train ``encoder.spatial`` and ``encoder.text`` in place (policy.ground_steps steps); returns the metrics."""
+           resume: bool = False, progress: bool = True, allow_changes: bool = False) -> dict:
+    """Train ``encoder.spatial`` and ``encoder.text`` in place (policy.ground_steps steps); returns the metrics.
+
+    ``resume`` refuses a checkpoint trained on other episodes or another config unless ``allow_changes``
+    (the caller passes the split it keeps; ``policy.ground_steps`` may grow, as ``train.steps`` may).
+    """
     import dataclasses
 
     from himem.config import to_dict
     from himem.train.checkpoint import load_checkpoint
     from himem.train.loop import Trainer
+    from himem.train.resume import ResumeRules
 
     p = cfg.policy
     w_col = getattr(p, "ground_colour_weight", 0.0)
@@ -214,9 +219,11 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
     for prm in params:  # policy.ground_freeze keeps them fixed after the warmup, not in it
         prm.requires_grad_(True)
     try:
+        inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": list(train_eps), "val_episodes": list(val_eps)}
+        rules = ResumeRules(compare=("data", "policy", "memory"), exempt=("policy.ground_steps",))
         trainer = Trainer(model, ds, tcfg, out, {**to_dict(cfg), "_stage2": {"part": "ground", "frames": len(ds)}},
-                          seed=cfg.seed, progress=progress, desc="stage2/ground")
-        ck = trainer.fit(resume=resume)
+                          seed=cfg.seed, progress=progress, desc="stage2/ground", inputs=inputs, resume_rules=rules)
+        ck = trainer.fit(resume=resume, allow_changes=allow_changes)
     finally:
         for prm in params:
             prm.requires_grad_(not encoder.grounding_frozen)

@@ -9,7 +9,8 @@ Run layout (one experiment root RUN)::
     RUN/latents/manifest.json   tokenizer checkpoint + hash, store fingerprint, latent_dim, episodes
 
 Train/val: ``data.val_fraction`` of the episodes (a seeded choice) are held out of training and
-used for the validation metrics; extraction covers every episode.
+used for the validation metrics; extraction covers every episode. A resumed run keeps the split and the
+normalisation stats its checkpoint recorded (``himem.train.resume``).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from himem.data.store import EpisodeStore, atomic_write_text
 from himem.errors import ConfigError, DataError, StaleCacheError
 from himem.flow.cache import FlowSource, check_cache
 from himem.models.tokenizer import FLOW_DECODER_ARTIFACT, LatentActionTokenizer, load_tokenizer, pool_flow
+from himem.train.resume import ResumeRules
 
 LATENTS_FORMAT = "himem-latents"
 LATENTS_VERSION = 1
@@ -100,18 +102,34 @@ def build_model(cfg: HiMemConfig, store: EpisodeStore, flow_size: int) -> tuple[
     return LatentActionTokenizer(cfg.tokenizer, **kw), kw
 
 
-def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progress: bool = True, stop_at: int | None = None) -> Path:
-    """Train the tokenizer into RUN/stage1; returns the final checkpoint directory."""
+# what a resume of Stage I must find unchanged (himem.train.resume)
+RESUME_RULES = ResumeRules(compare=("data", "flow", "tokenizer"), train_key="train1")
+
+
+def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progress: bool = True, stop_at: int | None = None,
+          allow_changes: bool = False) -> Path:
+    """Train the tokenizer into RUN/stage1; returns the final checkpoint directory.
+
+    ``resume`` refuses a checkpoint whose config or data differ from this run's unless ``allow_changes``; a
+    resumed run keeps the checkpoint's normalisation stats and train/val split.
+    """
     from himem.data.normalize import load_or_compute_stats
     from himem.train.loop import Trainer
+    from himem.train.resume import open_resume
     from himem.train.seed import seed_everything
 
     run = Path(run)
     store = require_store(cfg)
     flow_src = check_flow(cfg, run, store)  # refuses a stale or missing cache
     seed_everything(cfg.seed)
-    stats = load_or_compute_stats(store)
     train_eps, val_eps = split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed)
+    inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": train_eps, "val_episodes": val_eps}
+    point = open_resume(run / "stage1", config=to_dict(cfg), train=cfg.train1, rules=RESUME_RULES, seed=cfg.seed,
+                        inputs=inputs, allow_changes=allow_changes, desc="stage1") if resume else None
+    if point is not None:  # the checkpoint's data: its split and the stats its weights were trained with
+        inputs = point.data(inputs, store.episode_indices())
+        train_eps, val_eps = inputs["train_episodes"], inputs["val_episodes"]
+    stats = point.norm_stats if point is not None and point.norm_stats is not None else load_or_compute_stats(store)
     ds = _dataset(store, cfg.data.cameras, cfg.data.image_size, stats, train_eps, flow_src, cfg.data.in_memory)
     model, kw = build_model(cfg, store, flow_src.size)
     full = to_dict(cfg)
@@ -120,8 +138,8 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
                               "train_episodes": train_eps, "val_episodes": val_eps}
     trainer = Trainer(model, ds, cfg.train1, run / "stage1", full, norm_stats=stats, seed=cfg.seed,
                       extra_artifacts=lambda: {FLOW_DECODER_ARTIFACT: model.flow_decoder.state_dict()},
-                      progress=progress, desc="stage1")
-    ckpt = trainer.fit(resume=resume, stop_at=stop_at)
+                      progress=progress, desc="stage1", inputs=inputs, resume_rules=RESUME_RULES)
+    ckpt = trainer.fit(resume=point or False, stop_at=stop_at)
     if val_eps and (stop_at is None or trainer.step >= cfg.train1.steps):
         val = _dataset(store, cfg.data.cameras, cfg.data.image_size, stats, val_eps, flow_src, cfg.data.in_memory)
         metrics = evaluate(trainer.module.to("cpu").eval(), ds, val)

@@ -39,9 +39,13 @@ from himem.data.store import EpisodeStore, atomic_write_text
 from himem.errors import DataError, StaleCacheError
 from himem.models import skills as S
 from himem.stages.stage1 import file_hash, require_store  # shared with Stage I
+from himem.train.resume import ResumeRules
 
 SKILLS_FORMAT = "himem-skills"
 SKILLS_VERSION = 1
+# what a resume must find unchanged (himem.train.resume): discovery extends with skills.steps as a stage with train.steps
+DISCOVERY_RESUME_RULES = ResumeRules(compare=("data", "flow", "tokenizer", "skills"), exempt=("skills.steps",))
+POLICY_RESUME_RULES = ResumeRules(compare=("data", "tokenizer", "skills", "policy", "memory"), train_key="train2")
 
 
 
@@ -367,14 +371,17 @@ def _open_latents(cfg, run: Path, store: EpisodeStore):
     return latents
 
 
-def discover(cfg, run: str | os.PathLike, resume: bool = False, progress: bool = True, stop_at: int | None = None) -> tuple[Path, bool]:
+def discover(cfg, run: str | os.PathLike, resume: bool = False, progress: bool = True, stop_at: int | None = None,
+             allow_changes: bool = False) -> tuple[Path, bool]:
     """(a) + (b): train skill discovery in RUN/stage2/discovery, unfold into RUN/skills.
 
     Returns (discovery checkpoint, finished); unfolding happens only once discovery has finished,
     and is skipped when RUN/skills already matches this checkpoint, these latents and this store.
+    A resume keeps the episodes the checkpoint trained on (unfolding still covers the whole store).
     """
     from himem.config import to_dict
     from himem.train.loop import Trainer
+    from himem.train.resume import open_resume
     from himem.train.seed import seed_everything
 
     run = Path(run)
@@ -382,14 +389,23 @@ def discover(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     latents = _open_latents(cfg, run, store)
     seed_everything(cfg.seed)
     episodes = list(store.episode_indices())
-    model, ds = build_discovery(cfg, run, store, latents, episodes)
     sk = cfg.skills
-    tcfg = dataclasses.replace(cfg.train2, steps=sk.steps, batch_size=min(sk.batch_size, len(ds)), lr=sk.lr,
-                               warmup_steps=min(cfg.train2.warmup_steps, sk.steps // 10),
-                               save_every=min(cfg.train2.save_every, sk.steps))
-    trainer = Trainer(model, ds, tcfg, run / "stage2" / "discovery", {**to_dict(cfg), "_stage2": {"part": "discovery"}},
-                      seed=cfg.seed, progress=progress, desc="stage2/discovery")
-    disc_ckpt = trainer.fit(resume=resume, stop_at=stop_at)
+
+    def train_config(n: int):
+        return dataclasses.replace(cfg.train2, steps=sk.steps, batch_size=min(sk.batch_size, n), lr=sk.lr,
+                                   warmup_steps=min(cfg.train2.warmup_steps, sk.steps // 10),
+                                   save_every=min(cfg.train2.save_every, sk.steps))
+
+    inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": episodes}
+    out, full = run / "stage2" / "discovery", {**to_dict(cfg), "_stage2": {"part": "discovery"}}
+    point = open_resume(out, config=full, train=train_config(len(episodes)), rules=DISCOVERY_RESUME_RULES, seed=cfg.seed,
+                        inputs=inputs, allow_changes=allow_changes, desc="stage2/discovery") if resume else None
+    if point is not None:
+        inputs = point.data(inputs, episodes)
+    model, ds = build_discovery(cfg, run, store, latents, inputs["train_episodes"])
+    trainer = Trainer(model, ds, train_config(len(ds)), out, full, seed=cfg.seed, progress=progress, desc="stage2/discovery",
+                      inputs=inputs, resume_rules=DISCOVERY_RESUME_RULES)
+    disc_ckpt = trainer.fit(resume=point or False, stop_at=stop_at)
     if trainer.step < sk.steps:
         return disc_ckpt, False
     skills_root = run / "skills"
@@ -409,12 +425,17 @@ def discover(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     return disc_ckpt, True
 
 
-def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool = True, stop_at: int | None = None) -> Path:
-    """(c): LatentPolicy pretraining in RUN/stage2 (checkpoints there are what Stage III loads)."""
+def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool = True, stop_at: int | None = None,
+             allow_changes: bool = False) -> Path:
+    """(c): LatentPolicy pretraining in RUN/stage2 (checkpoints there are what Stage III loads).
+
+    A resume keeps the checkpoint's normalisation stats and train/val split (``himem.train.resume``).
+    """
     from himem.config import to_dict
     from himem.data.normalize import load_or_compute_stats
     from himem.stages.stage1 import split_episodes
     from himem.train.loop import Trainer
+    from himem.train.resume import open_resume
     from himem.train.seed import seed_everything
 
     run = Path(run)
@@ -426,8 +447,14 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
         raise StaleCacheError(f"skill labels {run / 'skills'} have D_h={labels.skill_dim} but skills.dims[-1]={cfg.skills.skill_dim}; "
                               f"re-run `{labels.refresh}` with this config")
     seed_everything(cfg.seed)
-    stats = load_or_compute_stats(store)
     train_eps, val_eps = split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed)
+    inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": train_eps, "val_episodes": val_eps}
+    point = open_resume(run / "stage2", config=to_dict(cfg), train=cfg.train2, rules=POLICY_RESUME_RULES, seed=cfg.seed,
+                        inputs=inputs, allow_changes=allow_changes, desc="stage2/policy") if resume else None
+    if point is not None:  # the checkpoint's data: its split and the stats its weights were trained with
+        inputs = point.data(inputs, store.episode_indices())
+        train_eps, val_eps = inputs["train_episodes"], inputs["val_episodes"]
+    stats = point.norm_stats if point is not None and point.norm_stats is not None else load_or_compute_stats(store)
     pds = policy_dataset(cfg, store, stats, train_eps, latents, labels)
     policy = LatentPolicy(cfg, store.proprio_dim, latents.latent_dim, cfg.skills.skill_dim)
     from himem.models.encoder import init_palette_from_store
@@ -438,24 +465,26 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     if cfg.policy.ground_steps > 0:  # (a'): the pixel query learns where the next grasp is, on single frames
         from himem.stages.grounding import ground
 
-        gm = ground(cfg, run, policy.encoder, store, train_eps, val_eps, resume=resume, progress=progress)
+        gm = ground(cfg, run, policy.encoder, store, train_eps, val_eps, resume=resume, progress=progress, allow_changes=allow_changes)
         full["_stage2"]["grounding"] = gm
         print("stage2/ground: " + ", ".join(f"{k} {v:.3g}" for k, v in gm.items()), flush=True)
-    pt = Trainer(policy, pds, cfg.train2, run / "stage2", full, norm_stats=stats, seed=cfg.seed, progress=progress, desc="stage2/policy")
-    return pt.fit(resume=resume, stop_at=stop_at)
+    pt = Trainer(policy, pds, cfg.train2, run / "stage2", full, norm_stats=stats, seed=cfg.seed, progress=progress, desc="stage2/policy",
+                 inputs=inputs, resume_rules=POLICY_RESUME_RULES)
+    return pt.fit(resume=point or False, stop_at=stop_at)
 
 
 def train(cfg, run: str | os.PathLike, resume: bool = False, progress: bool = True, stop_at: int | None = None,
-          discovery_stop_at: int | None = None) -> Path:
+          discovery_stop_at: int | None = None, allow_changes: bool = False) -> Path:
     """Discovery -> unfolding -> LatentPolicy pretraining; returns the policy's final checkpoint directory.
 
     ``discovery_stop_at`` / ``stop_at`` stop discovery / pretraining early with a checkpoint (as an
-    interruption would); a stopped discovery returns its checkpoint before unfolding.
+    interruption would); a stopped discovery returns its checkpoint before unfolding. ``allow_changes``
+    lets ``resume`` go on from checkpoints whose config or data differ (``himem.train.resume``).
     """
     import torch
 
     torch.set_flush_denormal(True)  # denormal floats make small CPU models 10-30x slower late in training
-    disc_ckpt, done = discover(cfg, run, resume=resume, progress=progress, stop_at=discovery_stop_at)
+    disc_ckpt, done = discover(cfg, run, resume=resume, progress=progress, stop_at=discovery_stop_at, allow_changes=allow_changes)
     if not done:
         return disc_ckpt
-    return pretrain(cfg, run, resume=resume, progress=progress, stop_at=stop_at)
+    return pretrain(cfg, run, resume=resume, progress=progress, stop_at=stop_at, allow_changes=allow_changes)

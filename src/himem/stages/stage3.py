@@ -357,28 +357,38 @@ def init_from_stage2(model, stage2_dir: str | os.PathLike) -> list[str]:
 
 def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progress: bool = True,
           stop_at: int | None = None, sources: dict | None = None, submodules_fn: Callable | None = None,
-          cache_dir: str | os.PathLike | None = None) -> Path:
+          cache_dir: str | os.PathLike | None = None, allow_changes: bool = False) -> Path:
     """Fine-tune into RUN/stage3 (or RUN/stage3_no_memory); returns the final checkpoint directory.
 
     ``sources`` / ``submodules_fn`` replace the Stage I/II sources and modules (tests). ``cache_dir`` holds the
     conv stem cache (default RUN/cache; an ablation under its own root passes the main run's, to share it).
+    ``resume`` refuses a checkpoint whose config or data differ from this run's unless ``allow_changes``; a
+    resumed run keeps the checkpoint's normalisation stats and train/val split (``himem.train.resume``).
     """
     import torch
 
     from himem.data.normalize import load_or_compute_stats
     from himem.stages.stage1 import require_store, split_episodes
     from himem.train.loop import Trainer
+    from himem.train.resume import ResumeRules, open_resume
     from himem.train.seed import seed_everything
 
     torch.set_flush_denormal(True)  # denormal floats make small CPU models 10-30x slower late in training
     run = Path(run)
     store = require_store(cfg)
     seed_everything(cfg.seed)
-    stats = load_or_compute_stats(store)
+    out = stage_dir(cfg, run)
     train_eps, val_eps = split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed)
+    inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": train_eps, "val_episodes": val_eps}
+    rules = ResumeRules(train_key="train3")  # every section but train1 / train2
+    point = open_resume(out, config=to_dict(cfg), train=cfg.train3, rules=rules, seed=cfg.seed, inputs=inputs,
+                        allow_changes=allow_changes, desc=out.name) if resume else None
+    if point is not None:  # the checkpoint's data: its split and the stats its weights were trained with
+        inputs = point.data(inputs, store.episode_indices())
+        train_eps, val_eps = inputs["train_episodes"], inputs["val_episodes"]
+    stats = point.norm_stats if point is not None and point.norm_stats is not None else load_or_compute_stats(store)
     sources = default_sources(cfg, run, store) if sources is None else dict(sources)
     model = build_model(cfg, store, submodules_fn)
-    out = stage_dir(cfg, run)
     full = to_dict(cfg)
     full["_stage3"] = {"store_fingerprint": store.fingerprint(), "train_episodes": train_eps, "val_episodes": val_eps,
                        "initialised_from": None, "feature_cache": use_feature_cache(cfg)}
@@ -396,13 +406,14 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
         from himem.models.encoder import init_palette_from_store
 
         init_palette_from_store(model.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, seed=cfg.seed)
-    if resume and (use_feature_cache(cfg) or use_stem_cache(cfg)):
-        from himem.train.checkpoint import latest_checkpoint, load_checkpoint
+    if point is not None and (use_feature_cache(cfg) or use_stem_cache(cfg)):
+        from himem.train.checkpoint import load_safetensors
+        from himem.train.resume import check_state
 
-        last = latest_checkpoint(out)
-        if last is not None:  # cache with the (frozen) encoder weights of the run being resumed
-            st, _, _ = load_checkpoint(last)
-            model.load_state_dict({k: v for k, v in st.items() if k.startswith("encoder.")}, strict=False)
+        # cache with the (frozen) encoder weights of the run being resumed (another shape: a named error)
+        st = {k: v for k, v in load_safetensors(point.path / "model.safetensors").items() if k.startswith("encoder.")}
+        check_state({k: v for k, v in model.state_dict().items() if k.startswith("encoder.")}, st, point, to_dict(cfg), out.name)
+        model.load_state_dict(st, strict=False)
     full["_stage3"]["stem_cache"] = use_stem_cache(cfg)
     if use_feature_cache(cfg):  # encode every frame once with the frozen encoder; train without images
         feats = FeatureSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, stats, train_eps,
@@ -416,5 +427,6 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
         ds.sources.update(stem.sources())
     full["_stage3"]["window_length"] = ds.L
     trainer = Trainer(model, ds, cfg.train3, out, full, norm_stats=stats, seed=cfg.seed, progress=progress,
-                      collate_fn=trim_collate(cfg.data.chunk), desc="stage3" if cfg.memory.enabled else "stage3_no_memory")
-    return trainer.fit(resume=resume, stop_at=stop_at)
+                      collate_fn=trim_collate(cfg.data.chunk), desc="stage3" if cfg.memory.enabled else "stage3_no_memory",
+                      inputs=inputs, resume_rules=rules)
+    return trainer.fit(resume=point or False, stop_at=stop_at)
