@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 from himem.config import PRESET_NAMES, HiMemConfig, apply_overrides, from_dict, get_preset
@@ -15,22 +16,34 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="a config.json (e.g. from a checkpoint) to start from instead of a preset")
     p.add_argument("--store", default=None, help="episode store directory (sets data.store)")
     p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="config overrides, e.g. train1.steps=200 data.cameras=front,wrist (also accepted as --train1.steps=200)")
+                   help="config overrides, e.g. train1.steps=200 data.cameras=front,wrist (also accepted as --train1.steps=200 "
+                        "or --train1.steps 200)")
 
 
-def split_override_flags(unknown: list[str]) -> tuple[list[str], list[str]]:
-    """Turn ``--a.b=v`` / ``--a.b v`` leftovers into overrides; return (overrides, still_unknown)."""
+# a bare ``section.field=value`` (or ``seed=1``) token: a config key, then "="
+_BARE_OVERRIDE = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*=")
+
+
+def split_override_flags(tokens: list[str], bare: bool = False) -> tuple[list[str], list[str]]:
+    """Pull config overrides out of command-line tokens; return (overrides as ``key=value``, the other tokens).
+
+    ``--a.b=v`` and ``--a.b v`` are overrides (a dotted long option is never a declared flag); the main entry
+    point takes them out before argparse runs, so argparse's KEY=VALUE positional cannot swallow the ``v`` of
+    ``--a.b v``. ``bare``: ``a.b=v`` tokens too (argparse leaves those over when they follow an option).
+    """
     out, rest, i = [], [], 0
-    while i < len(unknown):
-        u = unknown[i]
+    while i < len(tokens):
+        u = tokens[i]
         if u.startswith("--") and "." in u.split("=")[0]:
             if "=" in u:
                 out.append(u[2:])
-            elif i + 1 < len(unknown) and not unknown[i + 1].startswith("--"):
-                out.append(f"{u[2:]}={unknown[i + 1]}")
+            elif i + 1 < len(tokens) and not tokens[i + 1].startswith("--"):
+                out.append(f"{u[2:]}={tokens[i + 1]}")
                 i += 1
             else:
-                raise ConfigError(f"override {u!r}: missing a value (use {u}=VALUE)")
+                raise ConfigError(f"override {u!r}: missing a value (use {u} VALUE or {u}=VALUE)")
+        elif bare and _BARE_OVERRIDE.match(u):
+            out.append(u)
         else:
             rest.append(u)
         i += 1

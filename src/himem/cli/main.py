@@ -63,12 +63,17 @@ def main(argv: list[str] | None = None) -> int:
     mod = importlib.import_module(cmds[name][0])
     p = argparse.ArgumentParser(prog=f"himem {name}", description=getattr(mod, "HELP", cmds[name][1]))
     mod.add_arguments(p)
-    args, unknown = p.parse_known_args(argv[1:])
+    rest, extra = argv[1:], []
     try:
         if getattr(mod, "CONFIG_OVERRIDES", False):
             from himem.cli.common import split_override_flags
 
-            args.extra_overrides, unknown = split_override_flags(unknown)
+            # --a.b v / --a.b=v leave before argparse, whose KEY=VALUE positional would take the v of --a.b v
+            extra, rest = split_override_flags(rest)
+        args, unknown = p.parse_known_args(rest)
+        if getattr(mod, "CONFIG_OVERRIDES", False):
+            more, unknown = split_override_flags(unknown, bare=True)  # a.b=v after an option: argparse leaves it over
+            args.extra_overrides = extra + more
     except HimemError as e:
         print(f"himem {name}: error: {e}", file=sys.stderr)
         return 2

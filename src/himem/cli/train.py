@@ -20,7 +20,15 @@ CONFIG_OVERRIDES = True
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stage", type=int, required=True, choices=[1, 2, 3], help="1: tokenizer, 2: skills + latent policy, 3: memory fine-tuning")
     p.add_argument("--run", required=True, help="run root directory shared by the stages of one experiment")
-    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint of this stage")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the newest intact checkpoint of this stage (a damaged newer one is skipped with a "
+                        "warning); refused when the config, seed or data differ from the checkpoint's, except the run's "
+                        "length and scheduling (train.steps, save_every, log_every, keep_last, device, threads), so "
+                        "raising trainN.steps extends a finished run")
+    p.add_argument("--resume-allow-changes", action="store_true",
+                   help="like --resume, but go on when the checkpoint differs (the differences are listed as a warning): "
+                        "config changes take effect, the data stays the checkpoint's (its normalisation stats and "
+                        "train/val split; episodes added to the store since are not trained on)")
     p.add_argument("--no-memory", action="store_true", help="Stage III ablation: no memory bank (c^m = 0), everything else equal")
     add_config_arguments(p)
 
@@ -39,7 +47,8 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError(f"stage {args.stage} is not available in this install ({e})") from None
     run = Path(args.run)
     run.mkdir(parents=True, exist_ok=True)
-    out = mod.train(cfg, run, resume=args.resume)
+    resume = args.resume or args.resume_allow_changes  # the second implies the first
+    out = mod.train(cfg, run, resume=resume, allow_changes=args.resume_allow_changes)
     import torch.distributed as dist
 
     if dist.is_available() and dist.is_initialized():
