@@ -132,11 +132,15 @@ def test_killed_append_is_never_visible(tmp_path):
     ctx = mp.get_context("spawn")
     p = ctx.Process(target=_slow_writer, args=(str(s.root),))
     p.start()
-    # wait until the writer has started writing its temporary episode, then kill it
+    # wait until the writer has started writing its temporary episode (the directory, not just its owner file), then
+    # kill it
+    def tmp_dirs():
+        return [p for p in (s.root / "episodes").glob(".tmp-*") if p.is_dir()]
+
     deadline = time.time() + 60
-    while time.time() < deadline and not list((s.root / "episodes").glob(".tmp-*")):
+    while time.time() < deadline and not tmp_dirs():
         time.sleep(0.01)
-    assert list((s.root / "episodes").glob(".tmp-*")), "writer never started"
+    assert tmp_dirs(), "writer never started"
     os.kill(p.pid, signal.SIGKILL)
     p.join()
     reader = EpisodeStore(s.root)

@@ -24,6 +24,8 @@ import numpy as np
 
 from himem.errors import DataError
 
+EXTRAS_KINDS = "biuf"  # numpy dtype kinds an extra may have: bool, signed and unsigned integer, float
+
 
 @dataclass
 class Episode:
@@ -105,6 +107,12 @@ class Episode:
             v = np.asarray(v)
             if v.shape[:1] != (T,):
                 raise DataError(f"{name}: field 'extras[{k!r}]' must have T={T} rows, got shape {v.shape}; {fix}")
+            if v.dtype.kind not in EXTRAS_KINDS:  # zarr stores fixed-size numbers; objects and strings have no chunk layout
+                raise DataError(f"{name}: field 'extras[{k!r}]' has dtype {v.dtype}, allowed are bool, integer and float "
+                                "arrays; convert it (e.g. strings to category indices) or put it in 'metadata'")
+            if v.dtype.kind == "f" and v.size and not np.all(np.isfinite(v)):
+                bad = int(np.argwhere(~np.isfinite(v.reshape(T, -1)))[0][0])
+                raise DataError(f"{name}: field 'extras[{k!r}]' has NaN/inf at step {bad}; clean the recording or drop that extra")
             extras[k] = v
         try:
             json.dumps(self.metadata)
