@@ -12,7 +12,10 @@ to S x S and stored, so the stored numbers do not depend on the compute or stora
 
 Every episode file carries its own key (episode content hash + settings), so a run killed half way
 is resumed without redoing finished episodes, and appending episodes to the store recomputes only the
-new ones. The manifest is written last; ``check_cache`` refuses a cache whose manifest key does not
+new ones; a file that does not load (truncated by a crash) counts as missing and is recomputed, with a one-line
+warning. An episode replaced in the store has a new content hash, so its file is recomputed; one damaged behind the
+store's back fails the store's chunk checksums when it is read, so no flow is computed from damaged frames. The
+manifest is written last; ``check_cache`` refuses a cache whose manifest key does not
 match the store and settings (or that has no manifest) with one line naming the command to run.
 """
 
@@ -21,6 +24,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -55,11 +60,19 @@ def episode_path(root: Path, index: int) -> Path:
     return Path(root) / f"{index:06d}.npz"
 
 
+_UNREADABLE = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)  # what np.load raises on a bad .npz
+
+
 def _episode_meta(path: Path) -> dict | None:
+    """The meta record of a cached episode file; None if it is missing, or unreadable (truncated by a crash, or a
+    foreign file: a one-line warning says so), so the caller recomputes it as if it were missing."""
+    if not path.exists():
+        return None
     try:
         with np.load(path) as z:
             return json.loads(str(z["meta"]))
-    except (OSError, ValueError, KeyError, EOFError):  # missing, truncated or foreign file: recompute it
+    except _UNREADABLE as e:
+        print(f"himem flow: warning: cache file {path} is unreadable ({type(e).__name__}: {e}); recomputing it", file=sys.stderr)
         return None
 
 
@@ -149,7 +162,8 @@ def compute_cache(
     for p in root.glob("[0-9]*.npz"):  # episodes no longer in the store
         if p.name not in keep:
             p.unlink()
-    first = np.load(episode_path(root, eps[0]))["flow"]
+    with np.load(episode_path(root, eps[0])) as z:
+        first = z["flow"]
     manifest = {
         "format": FORMAT,
         "version": VERSION,
@@ -230,8 +244,12 @@ class FlowSource:
             path = episode_path(self.root, index)
             if not path.exists():
                 raise StaleCacheError(f"flow cache {self.root} has no episode {index}; run `himem flow --store STORE --run RUN`")
-            with np.load(path) as z:
-                arr = z["flow"][:, self._sel].astype(np.float32)
+            try:
+                with np.load(path) as z:
+                    arr = z["flow"][:, self._sel].astype(np.float32)
+            except _UNREADABLE as e:
+                raise StaleCacheError(f"flow cache {self.root}: episode file {path.name} is unreadable ({type(e).__name__}: {e}); "
+                                      "recompute it with `himem flow --store STORE --run RUN` (it redoes only unreadable files)") from None
             if self.in_memory:
                 self._cache[index] = arr
         return arr
