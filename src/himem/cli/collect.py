@@ -1,10 +1,15 @@
 """``himem collect --task T --episodes N --out DIR``: scripted-expert demonstrations into a native store.
 
-Worker processes (multiprocessing spawn) each build their own environment and expert, roll episodes
-out on the seeds they are handed, and append the successful ones to the store themselves (the store's
-atomic rename settles the races). Failed expert episodes are counted, never stored; more seeds are
-drawn until N episodes are stored (at most 3N attempts). ``DIR/summary.json`` records the expert
-success rate, mean episode length and seconds per episode.
+Worker processes (multiprocessing spawn) each build their own environment and expert and roll episodes
+out on the seeds they are handed; the parent appends the successful ones in seed order. Failed expert
+episodes are counted, never stored; more seeds are drawn until N episodes are stored (at most 3N attempts).
+
+Each episode is appended under the key ``collect/TASK/seed=S`` (``episode_key``): the store refuses a second
+episode with the same key, so two ``collect --append`` runs into one store store every seed once. Every rollout,
+failed ones included, is logged to ``DIR/collect_attempts.jsonl``; ``DIR/summary.json`` (expert success rate,
+failures, mean episode length, seconds per episode, seeds stored) is recomputed from the store and that log at the
+end of every run, so it describes every stored episode of the task, however many runs stored them (a resumed run
+with nothing left to do rewrites the same figures).
 
 Each stored episode has T = steps + 1 frames: the observation after the last action is kept, with
 its action row masked out (``action_mask[-1] = False``). Metadata: seed, cue, per-step expert phase
@@ -26,6 +31,7 @@ from typing import Any
 HELP = "record scripted-expert demonstrations into a store"
 
 _W: dict[str, Any] = {}  # per-process env, expert and store
+ATTEMPTS_LOG = "collect_attempts.jsonl"  # in the store: one JSON line per expert rollout of every run
 DEFAULT_NOISE, DEFAULT_NOISE_PROB = 0.01, 0.5  # execution noise of `himem collect` (see record_episode)
 
 
@@ -157,7 +163,6 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
             progress: bool = True, noise: float = DEFAULT_NOISE, noise_prob: float = DEFAULT_NOISE_PROB, **env_kwargs) -> dict:
     import multiprocessing as mp
 
-    import numpy as np
     from tqdm import tqdm
 
     from himem.data.store import EpisodeStore, atomic_write_text
@@ -172,7 +177,8 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
     H = probe.image_size
     store = EpisodeStore.create(out, cameras={c: (H, H) for c in probe.cameras}, proprio_dim=probe.proprio_dim,
                                 action_dim=probe.action_dim, fps=10.0, exist_ok=append,
-                                info={"task": task, "env": probe.config(), "source": "himem collect"})
+                                info={"task": task, "env": probe.config(), "source": "himem collect"},
+                                exists_fix="pass --append to add episodes to it, or choose another --out")
     env_cfg = probe.config()
     probe.close()
     before = len(store)
@@ -199,8 +205,9 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
             # then reproducible from its seed; with imap_unordered 228 of 800 quickstart episodes changed places)
             it = pool.imap(_record_one, seeds) if pool else map(_record_one, seeds)
             for ep, s in it:
-                if ep is not None:
-                    s["index"] = store.append(ep)
+                if ep is not None:  # a seed another run stored meanwhile returns that episode's index
+                    s["index"] = store.append(ep, key=episode_key(task, s["seed"]))
+                log_attempt(store, task, s)
                 stats.append(s)
                 bar.update(int(s["success"]))
                 bar.set_postfix(failed=sum(not x["success"] for x in stats))
@@ -209,22 +216,86 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 2, seed_st
         if pool:
             pool.close()
             pool.join()
-    ok = [s for s in stats if s["success"]]
-    fails: dict[str, int] = {}
-    for s in stats:
-        if not s["success"]:
-            fails[s["reason"]] = fails.get(s["reason"], 0) + 1
-    summary = {
-        "task": task, "episodes_requested": episodes, "episodes_stored": len(ok) + len(resumed),
-        "episodes_resumed": len(resumed), "attempts": len(stats),
-        "expert_success_rate": len(ok) / max(1, len(stats)), "failures": fails,
-        "mean_episode_length": float(np.mean([s["length"] for s in ok])) if ok else 0.0,
-        "seconds_per_episode": float(np.mean([s["seconds"] for s in stats])) if stats else 0.0,
-        "wall_seconds": time.perf_counter() - t0, "workers": workers, "store_size_before": before,
-        "seeds_stored": sorted([*resumed, *(s["seed"] for s in ok)]), "env": env_cfg, "action_noise": {"std": noise, "prob": noise_prob},
-    }
-    atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=2))
+    with store.lock():  # one summary at a time; each recomputes it from the store and the log, so the last is complete
+        summary = summarize(store, task, seed_start, episodes_requested=episodes, run_attempts=len(stats),
+                            resumed=len(resumed), before=before, wall_seconds=time.perf_counter() - t0, workers=workers,
+                            env=env_cfg, action_noise={"std": noise, "prob": noise_prob})
+        atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=2))
     return summary
+
+
+def episode_key(task: str, seed: int) -> str:
+    """The store key of a collected episode: one episode per (task, seed), as the resume logic counts them."""
+    return f"collect/{task}/seed={int(seed)}"
+
+
+def log_attempt(store, task: str, stats: dict) -> None:
+    """Append one rollout's outcome to the store's attempts log (under the store lock: one whole line per write)."""
+    rec = {"task": task, **{k: stats[k] for k in ("seed", "success", "length", "seconds", "reason")}}
+    with store.lock(), open(store.root / ATTEMPTS_LOG, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+
+
+def _attempts(store, task: str, seed_start: int) -> dict[int, dict]:
+    """{seed: its last logged rollout} for ``task`` from ``seed_start`` on (a line cut short by a kill is skipped)."""
+    path = store.root / ATTEMPTS_LOG
+    out: dict[int, dict] = {}
+    if not path.exists():
+        return out
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+            if rec["task"] == task and int(rec["seed"]) >= seed_start:
+                out[int(rec["seed"])] = rec
+        except (ValueError, KeyError, TypeError):
+            continue
+    return out
+
+
+def summarize(store, task: str, seed_start: int = 0, **run) -> dict:
+    """The collection summary of ``task`` (seeds >= ``seed_start``), recomputed from the store and the attempts log.
+
+    Every stored episode counts as a successful attempt. A store collected before the log existed has no record of
+    its failures: when the log holds nothing for the task, the rate, failures and timing come from the previous
+    ``summary.json`` of the same task (None if there is none). ``run`` adds this run's own figures (requested
+    episodes, attempts, wall time, ...).
+    """
+    import numpy as np
+
+    stored: dict[int, int] = {}  # seed -> steps (T - 1: the last frame has no action)
+    for i in store.episode_indices():
+        inf = store.info(i)
+        seed = inf.metadata.get("seed")
+        if inf.task == task and seed is not None and int(seed) >= seed_start:
+            stored.setdefault(int(seed), inf.length - 1)
+    log = _attempts(store, task, seed_start)
+    if log:
+        tried = set(log) | set(stored)
+        failed = [r for sd, r in log.items() if not r["success"] and sd not in stored]
+        rate = (len(tried) - len(failed)) / len(tried)
+        fails: dict[str, int] = {}
+        for r in failed:
+            fails[r["reason"]] = fails.get(r["reason"], 0) + 1
+        secs = float(np.mean([r["seconds"] for r in log.values()]))
+        total = len(tried)
+    else:
+        prev_path = store.root / "summary.json"
+        try:
+            prev = json.loads(prev_path.read_text()) if prev_path.exists() else {}
+        except ValueError:
+            prev = {}
+        prev = prev if isinstance(prev, dict) and prev.get("task") == task else {}
+        rate, fails, secs = prev.get("expert_success_rate"), prev.get("failures", {}), prev.get("seconds_per_episode", 0.0)
+        total = prev.get("attempts_total", prev.get("attempts", len(stored)))
+    return {
+        "task": task, "episodes_requested": run.get("episodes_requested"), "episodes_stored": len(stored),
+        "episodes_resumed": run.get("resumed", 0), "attempts": run.get("run_attempts", 0), "attempts_total": total,
+        "expert_success_rate": rate, "failures": fails,
+        "mean_episode_length": float(np.mean(list(stored.values()))) if stored else 0.0,
+        "seconds_per_episode": secs, "wall_seconds": run.get("wall_seconds", 0.0), "workers": run.get("workers"),
+        "store_size_before": run.get("before"), "seeds_stored": sorted(stored), "env": run.get("env"),
+        "action_noise": run.get("action_noise"),
+    }
 
 
 def stored_seeds(store, task: str, seed_start: int = 0) -> list[int]:
@@ -241,7 +312,8 @@ def stored_seeds(store, task: str, seed_start: int = 0) -> list[int]:
 def main(args) -> int:
     s = collect(args.task, args.episodes, args.out, workers=args.workers, seed_start=args.seed_start, append=args.append,
                 noise=args.noise, noise_prob=args.noise_prob, **_env_kwargs(args))
+    rate = "unknown" if s["expert_success_rate"] is None else f"{s['expert_success_rate']:.3f}"
     print(f"stored {s['episodes_stored']}/{s['episodes_requested']} episodes of {s['task']} in {args.out} "
-          f"(expert success {s['expert_success_rate']:.3f} over {s['attempts']} attempts, mean length "
+          f"(expert success {rate} over {s['attempts_total']} attempts, {s['attempts']} in this run, mean length "
           f"{s['mean_episode_length']:.1f} steps, {s['seconds_per_episode']:.2f} s/episode)")
-    return 0 if s["episodes_stored"] == s["episodes_requested"] else 1
+    return 0 if s["episodes_stored"] >= s["episodes_requested"] else 1
