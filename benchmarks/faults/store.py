@@ -15,6 +15,7 @@ import io
 import json
 import multiprocessing as mp
 import os
+import re
 import warnings
 from pathlib import Path
 from unittest import mock
@@ -53,7 +54,8 @@ def _matches(got, want) -> bool:
 
 
 def _short(text: str, n: int = 150) -> str:
-    text = " ".join(str(text).split())
+    """One line of at most ``n`` characters, the probe's temporary directory written as TMP."""
+    text = re.sub(r"\S*himem-fault-[^/\s]+", "TMP", " ".join(str(text).split()))
     return text if len(text) <= n else text[: n - 3] + "..."
 
 
@@ -121,13 +123,12 @@ def probe_append_oserror(tmp: Path) -> tuple[bool, str]:
     with mock.patch.object(os, "rename", refuse):
         try:
             s.append(_episode(5, T=12))
-            got = "no error"
+            got, ok = "no error", False
         except DataError as e:
-            got = f"DataError: {_short(e, 110)}"
+            got, ok = f"DataError: {_short(e, 200)}", "Permission denied" in str(e)
         except Exception as e:  # noqa: BLE001
-            got = f"raw {type(e).__name__}: {_short(e, 110)}"
-    ok = got.startswith("DataError") and calls[0] <= 100 and "ermission" in got
-    return ok, f"rename tried {calls[0]} times; {got}"
+            got, ok = f"raw {type(e).__name__}: {_short(e, 110)}", False
+    return ok and calls[0] <= 100, f"rename tried {calls[0]} times; {got}"
 
 
 def _collect_child(out: str, barrier, episodes: int) -> None:
@@ -302,6 +303,7 @@ def probe_flow_cache_over_damage(tmp: Path) -> tuple[bool, str]:
 
 # ---- 3. small ones -------------------------------------------------------------------------------------------------
 def _append_error(tmp: Path, mutate) -> str:
+    """What appending a mutated episode gives: 'accepted', the named error (without the store path) or a raw one."""
     from himem.errors import DataError
 
     s = _create(tmp / "s")
@@ -311,7 +313,7 @@ def _append_error(tmp: Path, mutate) -> str:
         s.append(ep)
         return f"accepted ({len(s)} episodes)"
     except DataError as e:
-        return f"DataError: {_short(e, 120)}"
+        return f"DataError: {_short(str(e).split('): ', 1)[-1], 200)}"
     except Exception as e:  # noqa: BLE001
         return f"raw {type(e).__name__}: {_short(e, 120)}"
 
