@@ -137,9 +137,12 @@ def test_nan_action_is_refused_by_the_store(tmp_path, episodes):
 
 def test_cli_lists_and_imports(dataset, tmp_path, capsys):
     _, root = dataset
-    assert cli(["import-lerobot", str(root), "--out", str(tmp_path / "s"), "--list"]) == 0
+    assert cli(["import-lerobot", str(root), "--list"]) == 0  # the documented form: no --out
     listed = json.loads(capsys.readouterr().out)
     assert listed["cameras"]["front"] == FRONT and listed["features"][ACTION]["shape"] == [2]
+    assert listed["episodes"] == 3 and listed["episode_indices"] == "0..2" and not (tmp_path / "s").exists()
+    assert cli(["import-lerobot", str(root)]) == 1  # importing still needs --out, and says so
+    assert "needs --out DATA" in capsys.readouterr().err
     assert cli(["import-lerobot", str(root), "--out", str(tmp_path / "s"), "--size", "32", "--episodes", "0:2", "--no-progress"]) == 0
     assert json.loads(capsys.readouterr().out)["written"] == 2
     assert cli(["store", "info", str(tmp_path / "s")]) == 0

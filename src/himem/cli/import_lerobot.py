@@ -1,5 +1,6 @@
 """``himem import-lerobot ROOT --out DATA``: a local LeRobot dataset (v3.0 or v2.1) into a himem store.
 
+    himem import-lerobot ~/data/aloha_sim_insertion --list     # what there is to map; needs no --out
     himem import-lerobot ~/data/aloha_sim_insertion --out DATA --size 64,64
     himem import-lerobot ROOT --out DATA --cameras front=observation.images.top,wrist=observation.images.wrist
 
@@ -18,7 +19,8 @@ HELP = "import a local LeRobot dataset (v3.0 / v2.1) into a himem store"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("root", help="the LeRobot dataset's local folder (holds meta/info.json)")
-    p.add_argument("--out", required=True, help="himem store directory (created, or appended to when re-run)")
+    p.add_argument("--out", default=None, help="himem store directory (created, or appended to when re-run); needed "
+                   "unless --list")
     p.add_argument("--cameras", default=None,
                    help="NAME=FEATURE pairs, comma separated (default: every video/image feature, named by its last part: "
                         "observation.images.top -> top)")
@@ -28,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", default=None, help="resize frames to H,W (e.g. 64,64; default: keep the dataset's)")
     p.add_argument("--episodes", default=None, help="which episodes: A:B (B excluded) or a comma list (default: all)")
     p.add_argument("--task", default=None, help="himem task name of every episode (default: the dataset folder's name)")
-    p.add_argument("--list", action="store_true", help="print the dataset's features, cameras and tasks, import nothing")
+    p.add_argument("--list", action="store_true",
+                   help="print the dataset's features, cameras, episodes and tasks, import nothing (no --out needed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -61,16 +64,33 @@ def parse_size(spec: str | None) -> tuple[int, int] | None:
     return h, w
 
 
+def _ranges(indices: list[int]) -> str:
+    """Sorted episode indices as runs, short however many there are: [0, 1, 2, 5] -> "0..2,5"."""
+    out, i = [], 0
+    while i < len(indices):
+        j = i
+        while j + 1 < len(indices) and indices[j + 1] == indices[j] + 1:
+            j += 1
+        out.append(f"{indices[i]}..{indices[j]}" if j > i else str(indices[i]))
+        i = j + 1
+    return ",".join(out)
+
+
 def main(args: argparse.Namespace) -> int:
     from himem.data.lerobot import LeRobotDataset, LeRobotMapping, import_lerobot, parse_cameras
+    from himem.errors import ConfigError
 
     if args.list:
         ds = LeRobotDataset(args.root)
         print(json.dumps({"root": str(ds.root), "codebase_version": ds.version, "fps": ds.fps, "episodes": len(ds.episodes),
+                          "episode_indices": _ranges(sorted(ds.episodes)),
                           "robot_type": ds.info.get("robot_type"), "cameras": ds.default_cameras(),
                           "features": {k: {"dtype": f.get("dtype"), "shape": f.get("shape")} for k, f in ds.features.items()},
                           "tasks": ds.tasks}, indent=2))
         return 0
+    if args.out is None:  # argparse cannot require it only without --list
+        raise ConfigError("import-lerobot needs --out DATA (the himem store to write); add it, or pass --list to only "
+                          "look at the dataset")
     mapping = LeRobotMapping(cameras=parse_cameras(args.cameras), state_key=args.state,
                              action_key=None if args.action.lower() == "none" else args.action,
                              size=parse_size(args.size), task=args.task)
