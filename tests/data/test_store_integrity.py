@@ -273,3 +273,15 @@ def test_exists_error_names_the_python_argument(tmp_path):
         _store(tmp_path)
     with pytest.raises(DataError, match=r"already exists; pass --append"):
         _store(tmp_path, exists_fix="pass --append")
+
+
+def test_store_still_pickles(tmp_path):
+    """Spawned DataLoader workers and pools receive the store pickled: its writer lock must not get in the way."""
+    import pickle
+
+    s = _store(tmp_path)
+    s.append(_ep(T=8))
+    s.read_episode(0)
+    with s.lock():
+        t = pickle.loads(pickle.dumps(s))
+    assert t.read_episode(0).length == 8 and t.append(_ep(T=8, seed=1)) == 1

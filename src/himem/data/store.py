@@ -291,6 +291,17 @@ class EpisodeStore:
         self._lock_mutex = threading.RLock()
         self._lock_depth = 0
 
+    def __getstate__(self) -> dict[str, Any]:
+        # picklable, as before the lock (spawned DataLoader workers and pools receive stores): a copy holds no lock
+        state = dict(self.__dict__)
+        del state["_lock_mutex"]
+        state["_lock_depth"] = 0
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._lock_mutex = threading.RLock()
+
     # ---- creation ------------------------------------------------------------------------------
     @classmethod
     def create(
