@@ -265,7 +265,7 @@ TEMPLATES = [  # (id, version, info field, template, what the error says)
     ("data-climbs-out", V2, "data_path", "../../../../../etc/{episode_index}passwd", r"outside the dataset root"),
     ("data-climbs-out", V3, "data_path", "../../../../../etc/{file_index}passwd", r"outside the dataset root"),
     ("data-absolute", V3, "data_path", "/etc/{chunk_index}passwd", r"resolves to /etc/0passwd, outside the dataset root"),
-    ("video-climbs-out", V2, "video_path", "../{video_key}/{episode_index}.mp4", r"video_path \(video 'observation.images.front'\) .* outside"),
+    ("video-climbs-out", V2, "video_path", "../{video_key}/{episode_index}.mp4", r"video_path, filled for video 'observation.images.front', .* outside"),
     ("video-attribute", V2, "video_path", "videos/chunk-{episode_chunk:03d}/{video_key.__class__.__mro__}/episode_{episode_index:06d}.mp4",
      r"\{video_key.__class__.__mro__\} is not allowed; v2.1 video_path templates take only \{episode_chunk\}, \{video_key\}, \{episode_index\}"),
     ("data-attribute", V3, "data_path", "data/chunk-{chunk_index.__class__}/file-{file_index:03d}.parquet", r"\{chunk_index.__class__\} is not allowed"),
@@ -297,7 +297,7 @@ def test_a_feature_named_to_climb_out_is_refused(roots, tmp_path):
     info = json.loads((bad / "meta/info.json").read_text())
     info["features"]["../../outside"] = info["features"].pop(FRONT)
     (bad / "meta/info.json").write_text(json.dumps(info))
-    with pytest.raises(DataError, match=r"video '../../outside'\) .* outside the dataset root"):
+    with pytest.raises(DataError, match=r"video '../../outside', .* outside the dataset root"):
         LeRobotDataset(bad)
 
 

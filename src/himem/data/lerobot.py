@@ -148,11 +148,11 @@ class LeRobotDataset:
             self._templates[kind], fields = self._template(kind)
             used |= fields
         self._chunks_size = self._need(self.info, "chunks_size", INFO_PATH, "chunks") if "episode_chunk" in used else 0
-        # the first episode's paths: a template that climbs out of the root fails here, before anything is read
-        self._fill("data", {"chunk_index": 0, "file_index": 0, "episode_chunk": 0, "episode_index": 0}, f"{INFO_PATH} data_path")
+        # the first files' paths: a template (or a feature name) that climbs out of the root fails here, before any read
+        first = {"chunk_index": 0, "file_index": 0, "episode_chunk": 0, "episode_index": 0}
+        self._fill("data", first, f"{INFO_PATH} data_path, filled for the first file,")
         for key in self.video_keys:
-            self._fill("video", {"chunk_index": 0, "file_index": 0, "episode_chunk": 0, "episode_index": 0, "video_key": key},
-                       f"{INFO_PATH} video_path (video {key!r})")
+            self._fill("video", {**first, "video_key": key}, f"{INFO_PATH} video_path, filled for video {key!r},")
         self.tasks, self.episodes = self._meta_v3() if self.version == "v3.0" else self._meta_v2()
 
     # ---- checks: what the metadata says is what LeRobot writes, and every file lies inside the root ---------------
