@@ -1,11 +1,12 @@
 """Fault probes for the LeRobot importer (``himem.data.lerobot``): a dataset's metadata is input, not trusted.
 
-Each probe writes a small dataset with the tests' writer (``tests/data/lerobot_fixture.py``, loaded by path), damages
-one thing (a path template that climbs out of the root, a symlink out of it, an image cell naming a file outside it, a
-template with attribute access, a malformed info.json / jsonl / meta parquet field) and reads episode 0: it passes when
-the read stops with one line of DataError naming what is wrong, and nothing outside the root was read. The last two
-probes run ``himem import-lerobot ROOT --list`` without ``--out`` (documented; must work) and an import without
-``--out`` (must say it needs one).
+Each probe copies a small dataset written with the tests' writer (``tests/data/lerobot_fixture.py``, loaded by path),
+damages one thing (a path template that climbs out of the root, a symlink out of it, an image cell naming a file
+outside it, a template with attribute access, a malformed info.json / jsonl / meta parquet field, a column name that
+cannot name a store array) and reads episode 0: it passes when the read stops with one line of DataError naming what
+is wrong (for a path outside the root, raised before the file is opened). The first two probes read undamaged
+datasets (the checks refuse nothing LeRobot writes); the last two run ``himem import-lerobot ROOT --list`` without
+``--out`` (documented; must work) and an import without ``--out`` (must say it needs one).
 
     python benchmarks/bench_faults.py --only lerobot --out ''
 """
@@ -285,6 +286,9 @@ PROBES = [
                    r"tasks.parquet row 0 field 'task_index' is None")),
     Probe("lerobot/v3-tasks-parquet-corrupt", f"meta/tasks.parquet not parquet: {NAMED} the file (was ArrowInvalid)",
           _refused("v3.0", lambda r, t: (r / "meta/tasks.parquet").write_bytes(b"not parquet"), r"cannot read meta/tasks.parquet")),
+    Probe("lerobot/column-name-dotdot", f"a data column named ../x (it would become a store array name): {NAMED} the column",
+          _refused("v2.1", lambda r, t: _parquet(r / "data/chunk-000/episode_000000.parquet", lambda rows: [x.update({"../x": 1.0}) for x in rows]),
+                   r"column '../x' cannot name a store array")),
     # the CLI
     Probe("lerobot/list-without-out", "himem import-lerobot ROOT --list (no --out): exit 0, features/cameras/episodes listed", _list_without_out),
     Probe("lerobot/import-without-out", "himem import-lerobot ROOT (no --out, no --list): exit 1, 'needs --out DATA'", _import_without_out),
