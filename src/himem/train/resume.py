@@ -44,10 +44,17 @@ from himem.train import checkpoint as ckpt
 ALLOW_FLAG = "--resume-allow-changes"
 # TrainConfig fields a resume may change freely: length of the run, checkpoint/log cadence, hardware and precision
 TRAIN_EXEMPT = ("steps", "save_every", "keep_last", "log_every", "device", "threads", "amp", "distributed")
-# config keys a resume may change freely: names and paths whose content is compared elsewhere, and scheduling knobs
+# config keys not compared here: names and paths whose content is compared elsewhere (the seed through train_state's,
+# the store through its fingerprint), and scheduling knobs
 EXEMPT_KEYS = ("preset", "seed", "data.store", "data.in_memory", "flow.batch_size", "policy.qwen_gradient_checkpointing")
 EXEMPT_SUFFIXES = (".threads", ".workers", ".num_workers", ".device", ".save_every", ".log_every", ".keep_last")
 _MISSING = "<missing>"
+
+
+def _warn(msg: str) -> None:
+    """One line on stderr, from rank 0 only (every torchrun rank runs the same checks)."""
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(msg, file=sys.stderr, flush=True)
 
 
 @dataclass(frozen=True)
@@ -109,6 +116,10 @@ def read(path: str | os.PathLike) -> ResumePoint:
     if why is not None:
         raise DataError(f"checkpoint {c} is damaged ({why}); resume from the run directory to fall back to the newest "
                         "intact checkpoint, or retrain")
+    return _point(c)
+
+
+def _point(c: Path) -> ResumePoint:
     return ResumePoint(c, json.loads((c / "config.json").read_text()), json.loads((c / "train_state.json").read_text()),
                        json.loads((c / "norm_stats.json").read_text()))
 
@@ -122,8 +133,8 @@ def find(run_dir: str | os.PathLike, desc: str = "train") -> ResumePoint | None:
         why = ckpt.damage(c)
         if why is None:
             for s, w in skipped:
-                print(f"{desc}: warning: skipping damaged checkpoint {s} ({w}); resuming from {c.name}", file=sys.stderr, flush=True)
-            return read(c)
+                _warn(f"{desc}: warning: skipping damaged checkpoint {s} ({w}); resuming from {c.name}")
+            return _point(c)
         skipped.append((c, why))
     if skipped:
         raise DataError(f"{desc}: every checkpoint in {Path(run_dir) / ckpt.CKPT_DIR} is damaged ({'; '.join(f'{s.name}: {w}' for s, w in skipped)}); "
@@ -147,8 +158,8 @@ def open_resume(run_dir: str | os.PathLike, *, config: dict[str, Any], train, ru
                           f"Restore those values (and the store) to resume, train into a new --run, or pass {ALLOW_FLAG} (allow_changes=True) "
                           "to go on with them (the data then stays the checkpoint's: its normalisation stats and train/val split)")
     if diffs:
-        print(f"{desc}: warning: resuming {point.path} with changes ({'; '.join(diffs)}); keeping the checkpoint's "
-              "normalisation stats and train/val split", file=sys.stderr, flush=True)
+        _warn(f"{desc}: warning: resuming {point.path} with changes ({'; '.join(diffs)}); keeping the checkpoint's "
+              "normalisation stats and train/val split")
     point.changes = diffs
     return point
 
@@ -216,9 +227,9 @@ def differences(point: ResumePoint, *, config: dict[str, Any], train, rules: Res
         out.append(f"seed: {ts['seed']} -> {seed}")
     if int(ts.get("world_size", 1)) != int(world):
         out.append(f"world_size (ranks, the global batch): {ts.get('world_size', 1)} -> {world}")
-    rec = point.inputs
-    for k in sorted(set(rec) & set(_plain(inputs or {}))):
-        a, b = rec[k], _plain(inputs)[k]
+    rec, now = point.inputs, _plain(inputs or {})
+    for k in sorted(set(rec) & set(now)):
+        a, b = rec[k], now[k]
         if a == b:
             continue
         if k.endswith("episodes") and isinstance(a, list) and isinstance(b, list):
@@ -240,18 +251,21 @@ def _likely_fields(old_cfg: dict, new_cfg: dict, old_shape: tuple | None, new_sh
     changed = []
     for k in sorted(set(old) & set(new)):
         a, b = old[k], new[k]
-        if a == b or _exempt(k, ResumeRules()) or k.split(".")[-1].endswith(("episodes", "fingerprint", "hash", "key")):
+        top = k.split(".", 1)[0]
+        if (a == b or _exempt(k, ResumeRules()) or (top.startswith("train") and top[5:].isdigit())  # no TrainConfig field shapes a model
+                or k.split(".")[-1].endswith(("episodes", "fingerprint", "hash", "key"))):
             continue
         pairs = list(zip(a, b)) if isinstance(a, list) and isinstance(b, list) else [(a, b)]
         ints = [(x, y) for x, y in pairs if isinstance(x, int) and isinstance(y, int) and not isinstance(x, bool) and x != y]
-        hit = bool(old_shape and new_shape and len(old_shape) == len(new_shape) and any(
-            (x in old_shape and y in new_shape) or any(p != q and p * y == q * x for p, q in zip(old_shape, new_shape))
-            for x, y in ints))  # the value itself, or a multiple of it (2 * latent_dim for mean and log-variance)
+        dims = list(zip(old_shape, new_shape)) if old_shape and new_shape and len(old_shape) == len(new_shape) else []
+        # 0: the value itself is the changed dimension; 1: it scales it (2 * latent_dim: mean and log-variance); 2: neither
+        rank = (0 if any((x, y) in dims for x, y in ints) else
+                1 if any(p != q and p * y == q * x for x, y in ints for p, q in dims) else 2)
         if ints or (not k.startswith("_") and (isinstance(a, (bool, str)) or (isinstance(a, list) and (not isinstance(b, list) or len(a) != len(b))))):
-            changed.append((not hit, k.startswith("_"), k, a, b))
+            changed.append((rank, k.startswith("_"), k, a, b))
     changed.sort(key=lambda c: c[:3])
-    hits = [c[2:] for c in changed if not c[0]]
-    return hits or [c[2:] for c in changed][:4]
+    best = min((c[0] for c in changed), default=2)
+    return [c[2:] for c in changed if c[0] == best][: 4 if best == 2 else None]
 
 
 def check_state(own: dict[str, Any], saved: dict[str, Any], point: ResumePoint, config: dict[str, Any], desc: str = "train") -> None:
