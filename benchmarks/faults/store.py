@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
 import io
 import json
 import multiprocessing as mp
@@ -90,9 +91,14 @@ def probe_clean_during_write(tmp: Path) -> tuple[bool, str]:
     p = mp.get_context("spawn").Process(target=_race_writer, args=(str(s.root), rounds, str(err)))
     p.start()
     cleans = overlapped = removed = 0
+    try:  # no age allowance: only the writer's own claim may keep its directory
+        clean = functools.partial(s.clean_tmp, older_than_s=0)
+        clean()
+    except TypeError:  # a himem before owner files: clean_tmp() takes no threshold
+        clean = s.clean_tmp
     while p.is_alive():
         live = [d for d in (s.root / EP_DIR).glob(".tmp-*") if d.is_dir()]
-        removed += s.clean_tmp()
+        removed += clean()
         cleans += 1
         overlapped += bool(live)
     p.join()
@@ -393,7 +399,7 @@ def probe_flow_truncated_npz(tmp: Path) -> tuple[bool, str]:
 
 
 PROBES = [
-    Probe("store/clean-during-write", "20 appends raced by `store clean` in a loop: 0 damaged or lost episodes",
+    Probe("store/clean-during-write", "20 appends raced by `store clean --older-than 0` in a loop: 0 damaged or lost episodes",
           probe_clean_during_write),
     Probe("store/append-oserror", "a non-collision rename error is a named DataError after a bounded number of tries",
           probe_append_oserror),
