@@ -12,7 +12,7 @@ APT_PACKAGES := make python3-venv libegl1 libgl1-mesa-dri libopengl0
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv system-deps install install-test quickstart test test-fast lint
+.PHONY: venv system-deps install install-test quickstart test test-fast lint env-metaworld
 
 venv:
 	@if [ "$(PY)" = "$(VENV)/bin/python" ] && [ ! -x "$(PY)" ]; then python3 -m venv $(VENV); fi
@@ -41,3 +41,10 @@ test-fast:
 
 lint:
 	$(PY) -m ruff check src tests benchmarks
+
+# Meta-World in its own venv (its simulator pins: metaworld 3.1.1, mujoco 3.3.0), with himem's torch-free client
+# (--no-deps: no torch, no main-environment mujoco). `himem bench metaworld` drives it.
+env-metaworld:
+	@[ -x .venv-metaworld/bin/python ] || python3 -m venv .venv-metaworld
+	.venv-metaworld/bin/python -m pip install -q -r envs/metaworld/requirements.txt
+	.venv-metaworld/bin/python -m pip install -q --no-deps -e .

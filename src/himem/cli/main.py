@@ -23,7 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "extract-latents": ("himem.cli.extract_latents", "store Stage-I posterior means Z^l per episode"),
     "eval": ("himem.cli.eval", "roll a policy out closed loop on the built-in suite"),
     "quickstart": ("himem.cli.quickstart", "collect, train all stages and ablations, evaluate, report"),
-    "serve": ("himem.cli.serve", "serve a policy over websockets (openpi-style)"),
+    "serve": ("himem.cli.serve", "serve a policy over websockets (openpi's protocol; one session per connection)"),
+    "bench": ("himem.cli.bench", "run an external benchmark end to end from its own environment (metaworld: MT10)"),
     "import-lerobot": ("himem.cli.import_lerobot", "import a local LeRobot dataset (v3.0 / v2.1) into a himem store"),
     "store": ("himem.cli.store", "inspect or check an episode store"),
 }
