@@ -2,6 +2,7 @@
 
 import json
 import sys
+from typing import ClassVar
 import threading
 import time
 import urllib.request
@@ -24,7 +25,7 @@ OBS = {"proprio": np.ones(3, np.float32), "images": {"front": np.zeros((8, 8, 3)
 class CountingPolicy:
     """Stateful: returns how many steps it has seen since reset (like a memory policy's bank size)."""
 
-    seeds: list = []
+    seeds: ClassVar[list] = []
 
     def __init__(self):
         self.n = 0
@@ -161,9 +162,8 @@ def test_sessions_and_frames_are_bounded():
             PolicyClient(port=srv.port)
         a.close()
         time.sleep(0.2)
-        with PolicyClient(port=srv.port) as b:  # the slot is free again
-            with pytest.raises(RemotePolicyError):
-                b.select_action({**OBS, "images": {"front": np.zeros((200, 200, 3), np.uint8)}})  # 120 kB > 64 kB
+        with PolicyClient(port=srv.port) as b, pytest.raises(RemotePolicyError):  # the slot is free again
+            b.select_action({**OBS, "images": {"front": np.zeros((200, 200, 3), np.uint8)}})  # 120 kB > 64 kB
         time.sleep(0.2)
         with PolicyClient(port=srv.port) as c:
             assert c.select_action(OBS)[0] == 1

@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -280,8 +279,8 @@ def write_report(out: Path, results: dict) -> Path:
         lo, hi = r["ci95"][n]
         return f"{100 * r['success'][n]:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
 
-    lines = ["# Meta-World MT10", "", f"{results['tasks'][next(iter(results['tasks']))]['episodes']} episodes per task "
-             "and policy (MT10's goals, one per episode), 95% Wilson intervals.", "",
+    n_eval = results["tasks"][next(iter(results["tasks"]))]["episodes"]
+    lines = ["# Meta-World MT10", "", f"{n_eval} episodes per task and policy (MT10's goals, one per episode), 95% Wilson intervals.", "",
              "| task | demos | " + " | ".join(label.get(n, n) for n in names) + " |", "|---|---|" + "---|" * len(names)]
     for t, r in results["tasks"].items():
         lines.append(f"| {t} | {r['demonstrations']} | " + " | ".join(cell(r, n) for n in names) + " |")

@@ -148,7 +148,7 @@ class PolicyServer:
                 t0 = time.perf_counter()
                 try:
                     if isinstance(raw, str):
-                        raise ValueError("expected a binary msgpack frame, got a text frame")
+                        raise ValueError("expected a binary msgpack frame, got a text frame")  # noqa: TRY004 - a user error
                     msg = unpackb(raw)
                     if isinstance(msg, dict) and CTRL in msg:
                         kind = msg[CTRL]
@@ -174,7 +174,7 @@ class PolicyServer:
                     await ws.send(packb(reply))
                 except ConnectionClosed:
                     return
-                except Exception as e:  # noqa: BLE001 (openpi's contract: a text frame, then close 1011)
+                except Exception as e:
                     log.exception("session %d: request failed", self.sessions)
                     text = f"{type(e).__name__}: {e}" if isinstance(e, user_errors) else \
                         f"{type(e).__name__}: {e} (the traceback is in the server's log)"
