@@ -2,11 +2,11 @@
 
 import json
 import sys
-from typing import ClassVar
 import threading
 import time
 import urllib.request
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
