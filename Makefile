@@ -33,7 +33,7 @@ install-test: venv
 	$(PY) -m pip install -q -c constraints.txt -e ".[$(TEST_EXTRAS)]" dm-tree
 	$(PY) -m pip install -q -c constraints.txt --no-deps openpi-client
 
-test: install-test
+test: install-test env-metaworld  # the Meta-World venv: the served-policy client test runs in it
 	$(PY) -m pytest -q
 
 test-fast:
