@@ -114,12 +114,12 @@ PRESETS = {
     # ~70-step episode (put_back_block) before the oldest (the cue) is folded into the summary mean.
     # fixed_point_iters=4: flags settle in ~3 passes; 16 made each post-warmup step ~2x slower on 2 cores.
     # chunk_discount=0.2: the executed first actions dominate L_act (noisy demonstrations; docs/stage3.md)
-    # subgoal_events=2: x~ predicts where the next two grasps/releases happen (our addition; put_back_block 70% with it
-    # against 10-17% without, the memory-less ablation 23%: docs/stage3.md "Subgoal targets")
+    # subgoal_events=2: x~ predicts where the next two grasps/releases happen (our addition), so the memory tokens
+    # must carry the place a cue names (put_back_block's spot): docs/stage3.md "Subgoal targets"
     # freeze_conv_stages=2: the first two conv stages (80% of the encoder's multiply-adds at 32 px) keep their Stage II
-    # weights and run once per frame before training (stage3.StemSource); Stage III steps cost ~0.25 s teacher-forced and
-    # ~0.5 s after, against ~0.7 and ~0.9 s, and the same data and budget gave oap 70 / pbb 57 / press 10 / pp 90 (x11)
-    # against 67 / 50 / 13 / 93 with every stage fine-tuned (run G; docs/stage3.md "Ninth session")
+    # weights and run once per frame before training (stage3.StemSource), which cuts a Stage III step to about a third
+    # teacher-forced and about half after the warmup, with the later stages still fine-tuned for what the memory
+    # stores (docs/stage3.md "Where the cpu and quickstart settings come from")
     "cpu": MemoryConfig(token_dim=64, max_tokens=16, heads=2, attn_dim=64, gate_hidden=64, teacher_warmup_steps=500,
                         fixed_point_iters=4, decoder_hidden=128, decoder_layers=2, chunk_discount=0.2, subgoal_events=2,
                         freeze_conv_stages=2),

@@ -40,8 +40,8 @@ class PolicyConfig:
     #                                    palette entry in the centre (S/4 x S/4) of ground_colour_camera's frame at the grasp; 0 = off
     ground_colour_camera: str = "wrist"  # grounding warmup: the camera that sees the grasped object at its centre (a wrist camera)
     ground_freeze: bool = False  # keep what the warmup learned: the text encoder and the pixel query's attention (palette logits,
-    #                              position bias, temperature, chain) get no gradient in Stage II and III (after the warmup, oap's
-    #                              colour query fell from 0.88 to 0.44 correct over Stage II + III without this)
+    #                              position bias, temperature, chain) get no gradient in Stage II and III, whose losses
+    #                              otherwise erode the colour query the warmup found
     planner: Literal["small", "qwen"] = "small"  # planner backbone: small transformer (CPU) or Qwen3-VL (extra `qwen`)
     planner_layers: int = 2  # small planner: transformer layers over the per-step tokens
     planner_heads: int = 4  # small planner: attention heads (must divide hidden_dim)
@@ -123,12 +123,12 @@ class PolicyConfig:
 PRESETS = {
     "tiny": PolicyConfig(hidden_dim=32, image_widths=[8, 16], spatial_queries=1, planner_layers=1, planner_heads=2, executor_hidden=32, executor_layers=1),
     # cpu: 4 colour-keyed pixel queries (16-colour palette), chained colour-then-place, grounded before Stage II on
-    # single frames (1000 warmup steps with the grasped colour as a second target) and kept fixed afterwards. Against
-    # the earlier default (2 queries over the stage-3 map, no warmup), with the same data and budget (x9 vs run E,
-    # docs/stage3.md "Eighth session"): observe_and_pick_up 70% vs 37% (cue swap 75% vs 23%), pick_place 63% vs 43%,
-    # put_back_block 43% vs 70%. The earlier default is `policy.spatial_source=stage policy.spatial_queries=2
-    # policy.spatial_palette=0 policy.ground_steps=0 policy.spatial_chain=false policy.ground_colour_weight=0
-    # policy.ground_freeze=false`.
+    # single frames (1000 warmup steps with the grasped colour as a second target) and kept fixed afterwards. The
+    # choice of block on the suite's memory tasks is learned from the few steps whose action depends on it; the
+    # warmup asks for it directly, and freezing keeps Stage II and III from unlearning it (docs/stage3.md
+    # "Where the cpu and quickstart settings come from"). The stage-map encoder without the warmup is
+    # `policy.spatial_source=stage policy.spatial_queries=2 policy.spatial_palette=0 policy.ground_steps=0
+    # policy.spatial_chain=false policy.ground_colour_weight=0 policy.ground_freeze=false`.
     "cpu": PolicyConfig(hidden_dim=128, image_widths=[32, 64, 64, 64], spatial_queries=4, spatial_source="pixels", spatial_palette=16,
                         spatial_chain=True, ground_steps=1000, ground_colour_weight=1.0, ground_freeze=True,
                         planner_layers=2, planner_heads=4, executor_hidden=256),

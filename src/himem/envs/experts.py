@@ -39,7 +39,7 @@ GRIP_TOL = 0.01  # the descent before a grasp: done within 1 cm (the world grasp
 RELEASE_TOL = 0.015  # the descent before a release: done within 1.5 cm (a block counts on a spot within 2 cm). At 1 cm
 #                  the noisy demonstrations released at most 0.71 cm off their target (90% within 0.30 cm), and a
 #                  learned policy that came down 1.1 cm off the mat never saw a release there: it held the block
-#                  until the time ran out (put_back_block, docs/stage3.md "Twelfth session")
+#                  until the time ran out (put_back_block)
 
 
 class ScriptedExpert:

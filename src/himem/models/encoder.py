@@ -71,25 +71,23 @@ class PixelQuery(nn.Module):
     conjunction learned from deep features. A learned per-view, per-query position bias lets a query ignore a fixed
     distractor (the suite's red status lamp) or look at a fixed place (a cue's pedestal); a learned temperature lets it
     sharpen onto a few pixels. Each query returns its soft-argmax (x, y) and the attended RGB. N = M * V with the view
-    index fastest (``images.flatten(0, 2)`` of (B, T, V, ...)). Measured on a grounding probe (regress the first grasp's
-    xy from the first frame, 800 pick_place layouts): 80% of held-out predictions within 3 cm after 10 epochs, 93%
-    after 40; the stage-map query and the plain encoder stayed at the mean (32%) for 30 epochs.
+    index fastest (``images.flatten(0, 2)`` of (B, T, V, ...)). On a grounding probe (regress the first grasp's xy
+    from the first frame) this query learns where the named block is within a few epochs, where the stage-map query
+    and the plain encoder stay at the mean (docs/stage3.md "Colour-keyed pixel attention").
 
     ``palette=K`` keys a pixel by the nearest of K palette colours instead (``init_palette``: a k-means of the data's
     distinct colours in a chromaticity + brightness space, ``palette_features``, then fixed; a lookup table makes the
     key one gather per pixel) and makes a query a distribution over the palette: "blue" is one palette entry (or a few
-    shades), not a direction that must also reject yellow and cyan. With 140 pick_place layouts the soft version of
-    this key reached 67% within 3 cm held-out against 37% for the linear key (grounding probe). Grounded on single
-    frames before Stage II (stages/grounding.py), the RGB palette's warmup converged in some runs only (pick_place
-    held-out 25-74% over 3 seeds); with the chromaticity key and 4 queries it reached 74-100% over 4 seeds
-    (docs/stage3.md "Seventh session").
+    shades), not a direction that must also reject yellow and cyan, so it needs fewer layouts to learn than the
+    linear key. The palette lives in a chromaticity + brightness space (``palette_features``), in which the
+    grounding warmup before Stage II (stages/grounding.py) converges reliably with 4 queries.
 
     ``chain=True`` (palette only): *colour, then place*. Query 0 attends as above; its attended palette distribution
     c (N, K) adds beta_q log c to the palette logits of queries 1.., and where query 0 looked hardest (its attention over
     its maximum) is subtracted, times gamma_q, from their position logits. "The block that looks like the one on the
     pedestal" is then two one-hop queries. ``return_colour=True`` also returns c (query 0's, with or without the chain):
-    the grounding warmup's colour target trains it (docs/stage3.md "Eighth session": observe_and_pick_up held-out within
-    3 cm 0.50 after the warmup, 0.09-0.27 without the chain).
+    the grounding warmup's colour target trains it. Without the chain, one query must learn the colour and the place
+    at once, and the warmup rarely finds observe_and_pick_up's matching block.
     """
 
     def __init__(self, dim: int, queries: int, cameras: int, image_size: int, key_dim: int = 16, palette: int = 0,
@@ -107,7 +105,8 @@ class PixelQuery(nn.Module):
             # chain: queries 1.. add beta_q * log(query 0's attended palette distribution) to their logits (colour, then place)
             self.chain_beta = nn.Parameter(torch.ones(queries - 1)) if chain else None
             # and subtract gamma_q x query 0's attention (peak 1) from their pixel logits: "that colour, somewhere else"
-            # (init 4: learned from 0 it went negative, and the warmup found the matching block less often: 46% vs 50%)
+            # (init 4: started at 0 it is learned slightly negative, which draws queries 1.. towards where query 0
+            # looked instead of away from it)
             self.chain_inhibit = nn.Parameter(torch.full((queries - 1,), 4.0)) if chain else None
         else:
             if chain:
@@ -224,8 +223,8 @@ def palette_features(rgb: Tensor) -> Tensor:
 
     The palette key's space. A face of a block in shadow and one in light differ mostly in brightness, so chromaticity
     keeps a block's shades in one palette entry, while the small brightness term still tells the greys (table, bin,
-    robot) apart. In RGB, a k-means over the suite's frames merged orange with yellow: an "orange" query then found
-    the yellow block (grounding warmup, orange 27% within 3 cm against 73% here)."""
+    robot) apart. In RGB, a k-means over the suite's frames merges orange with yellow, and an "orange" query then
+    finds the yellow block."""
     s = rgb.sum(-1, keepdim=True)
     return torch.cat([rgb / (s + 0.15), 0.3 * s / 3], -1)
 

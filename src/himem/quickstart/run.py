@@ -29,19 +29,17 @@ DEFAULT_TASKS = ("observe_and_pick_up", "put_back_block", "press_button", "pick_
 VARIANTS = ("himem", "no_memory", "no_stage2", "dense_history")
 DEFAULT_VARIANTS = ("himem", "no_memory")
 # Demonstrations per task as a multiple of QuickstartOptions.episodes. observe_and_pick_up's choice ("the block that
-# matches the one shown on the pedestal") is learned from its layouts: with 200 the grounding warmup reached 1.00 on
-# its training frames and 0.58 on held-out ones, with 600 0.88, and the task went from 70% to 92% (3 Stage III seeds).
-# put_back_block fell from 63% to 41% over the same seeds, so the M(1) mean is unchanged (docs/stage3.md "Tenth session").
+# matches the one shown on the pedestal") is learned from its layouts, and the grounding warmup overfits the layouts
+# of 200 demonstrations (it fits its training frames, not held-out ones), so that task collects three times as many
+# (docs/stage3.md "Where the cpu and quickstart settings come from").
 DEFAULT_TASK_SCALE: dict[str, float] = {"observe_and_pick_up": 3.0}
 
-# The quickstart's compute budget per preset (aimed at 30 min on 2 CPU cores; with the chained pixel encoder the
-# default run took 35.2 min, and a budget cut to 30 min lost the grounding: docs/stage3.md "Eighth session"; freezing
-# and caching the first two conv stages in Stage III took it to 25.4 min at 1200 Stage III steps, and 1600 steps gave
-# 80 / 43 / 23 / 83% against 70 / 30 / 3 / 80% on the same Stage II: "Ninth session"; 2400 gave put_back_block +13
-# points on each of three Stage III seeds on run N's Stage II, 30/57/37 -> 43/70/50%: "Eleventh session"), applied before the user's
-# overrides (which win). Measured with denormals flushed (see Pipeline.__init__), 2 cores, 200 noisy demonstrations
-# per task: Stage I ~17 it/s (B=32), Stage II pretraining ~6 it/s (B=32), Stage III ~3.3 it/s teacher-forced and
-# ~2.4 it/s after warmup (himem; no_memory ~3.7 it/s), B=8 whole episodes in length-grouped, trimmed batches.
+# The quickstart's compute budget per preset, applied before the user's overrides (which win). It aims at 30 min on 2
+# CPU cores: 32 px frames, short Stage I and II, and most of the time in Stage III, where the memory tasks are learned
+# (how each number was chosen: docs/stage3.md "Where the cpu and quickstart settings come from"). On 2 cores, with
+# denormals flushed (see Pipeline.__init__) and 200 noisy demonstrations per task: Stage I ~17 it/s (B=32), Stage II
+# pretraining ~6 it/s (B=32), Stage III ~3.3 it/s teacher-forced and ~2.4 it/s after warmup (himem; no_memory
+# ~3.7 it/s), B=8 whole episodes in length-grouped, trimmed batches.
 # data.window=0 trains Stage III on whole episodes (the bank starts empty at every window start, so a window must
 # hold both the cue and the step that needs it: put_back_block spans ~80 steps).
 PRESET_OVERRIDES: dict[str, list[str]] = {

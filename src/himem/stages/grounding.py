@@ -15,8 +15,8 @@ and III (docs/stage3.md). This warmup asks the question directly and cheaply, be
 Only the pixel query and the text encoder are trained here (no conv: 1000 steps of 128 frames took 84 s on one thread),
 and they initialise the LatentPolicy's ``encoder.spatial`` / ``encoder.text``; the head is dropped. The targets come
 from the demonstrations' own proprio and gripper commands, no labels. Checkpoints in RUN/stage2/ground (resumable).
-With the RGB palette and 2 queries it converged in some runs only (pick_place held-out 25-74% over seeds); with the
-chromaticity palette and 4 queries, 74-100% over 4 seeds (docs/stage3.md "Seventh session"). The validation episodes'
+It converges reliably with the chromaticity palette (``models.encoder.palette_features``) and 4 queries; with an RGB
+palette and 2 it depends on the seed (docs/stage3.md "Where the cpu and quickstart settings come from"). The validation episodes'
 frames give ``val/within_3cm``: the fraction of held-out predictions within 3 cm (position units are the store's:
 metres in the built-in suite).
 """
