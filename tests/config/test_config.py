@@ -31,3 +31,44 @@ def test_overrides_are_typed_and_validated():
         apply_overrides(cfg, ["memory.freeze_conv_stages=-1"])
     with pytest.raises(ConfigError, match=r"unknown field 'bogus'"):
         from_dict(HiMemConfig, {"bogus": 1})
+
+
+# What `himem quickstart` trained before the quickstart preset existed: the cpu preset, then these overrides
+# (himem.quickstart.run.PRESET_OVERRIDES["cpu"], removed). The quickstart preset must be this config, value for value.
+QUICKSTART_OVERRIDES_BEFORE_THE_PRESET = [
+    "data.image_size=32", "data.window=0",
+    "train1.steps=300", "train1.batch_size=32",
+    "skills.steps=300", "train2.steps=600", "train2.batch_size=32",
+    "train3.steps=2400", "train3.batch_size=8", "memory.teacher_warmup_steps=300",
+]
+
+
+def test_the_quickstart_preset_is_the_cpu_preset_with_the_quickstarts_former_overrides():
+    import json
+
+    before = to_dict(apply_overrides(get_preset("cpu"), QUICKSTART_OVERRIDES_BEFORE_THE_PRESET))
+    now = to_dict(get_preset("quickstart"))
+    assert (before.pop("preset"), now.pop("preset")) == ("cpu", "quickstart")
+    # JSON text, so an int that became a float (300 -> 300.0) or a list that became a tuple is a difference too
+    assert json.dumps(now, sort_keys=True) == json.dumps(before, sort_keys=True)
+    assert now == before
+
+
+def test_budget_scale_multiplies_every_step_count_and_nothing_else():
+    from himem.config import BUDGET_STEPS, budget_steps, scaled_budget
+
+    cfg = get_preset("quickstart")
+    base = budget_steps(cfg)
+    assert set(base) == set(BUDGET_STEPS) and base["train3.steps"] == 2400 and all(n > 0 for n in base.values())
+    assert scaled_budget(cfg, 1.0) == []
+    scaled = apply_overrides(cfg, scaled_budget(cfg, 2.5))
+    assert budget_steps(scaled) == {k: round(n * 2.5) for k, n in base.items()}
+    a, b = to_dict(cfg), to_dict(scaled)
+    for key in BUDGET_STEPS:  # every other field is unchanged
+        section, name = key.split(".")
+        a[section].pop(name), b[section].pop(name)
+    assert a == b
+    tiny = get_preset("tiny")
+    assert budget_steps(apply_overrides(tiny, scaled_budget(tiny, 0.01)))["train1.steps"] == 1  # >= 1 stays >= 1
+    with pytest.raises(ConfigError, match="--budget-scale must be > 0"):
+        scaled_budget(cfg, 0.0)

@@ -225,11 +225,80 @@ def test_report_links_are_relative_to_the_report(tmp_path, monkeypatch):
 
 
 def test_user_overrides_beat_the_quickstart_budget(tmp_path):
-    from himem.quickstart.run import PRESET_OVERRIDES, Pipeline
+    from himem.quickstart.run import Pipeline
 
-    assert "train3.steps=2400" in PRESET_OVERRIDES["cpu"]
-    p = Pipeline(QuickstartOptions(out=tmp_path / "q", preset="cpu", overrides=["train3.steps=5"]))
+    assert QuickstartOptions(out=tmp_path).preset == "quickstart" and get_preset("quickstart").train3.steps == 2400
+    p = Pipeline(QuickstartOptions(out=tmp_path / "q", overrides=["train3.steps=5"]))
+    assert p.cfg.preset == "quickstart"
     assert p.cfg.train3.steps == 5 and p.cfg.data.image_size == 32 and p.cfg.data.store == str(tmp_path / "q" / "data")
+    # --preset cpu is the cpu preset itself now (64 px, Stage III on windows), not the quickstart's experiment
+    cpu = Pipeline(QuickstartOptions(out=tmp_path / "c", preset="cpu")).cfg
+    assert cpu.preset == "cpu" and cpu.data.image_size == 64 and cpu.train3.steps == get_preset("cpu").train3.steps
+
+
+def _train_config(argv: list[str], monkeypatch) -> "object":
+    """The config `himem train ARGV` hands its stage's train(), captured instead of training."""
+    import importlib
+
+    from himem.cli.main import main as cli_main
+
+    stage = int(argv[argv.index("--stage") + 1])
+    seen = []
+    mod = importlib.import_module(f"himem.stages.stage{stage}")
+    monkeypatch.setattr(mod, "train", lambda cfg, run, **kw: seen.append(cfg) or run)
+    assert cli_main(["train", *argv]) == 0
+    return seen[0]
+
+
+@pytest.mark.parametrize("budget_scale", [1.0, 2.5])
+def test_himem_train_preset_quickstart_builds_the_quickstarts_config(tmp_path, monkeypatch, budget_scale):
+    """`himem train --stage N --preset quickstart`, as the README runs it stage by stage, trains the config that
+    `himem quickstart` trains and records in .done/experiment.json (Stage III's no_memory variant: --no-memory)."""
+    import json
+
+    from himem.config import to_dict
+    from himem.quickstart.ablations import variant_config
+    from himem.quickstart.run import Pipeline
+
+    out = tmp_path / "qs"
+    p = Pipeline(QuickstartOptions(out=out, budget_scale=budget_scale))
+    p.check_same_experiment()
+    recorded = json.loads((out / ".done" / "experiment.json").read_text())["config"]
+    assert recorded == json.loads(json.dumps(to_dict(p.cfg)))
+    args = ["--preset", "quickstart", "--store", str(out / "data"), "--run", str(out / "run")]
+    if budget_scale != 1.0:
+        args += ["--budget-scale", str(budget_scale)]
+    for stage in (1, 2, 3):
+        cfg = _train_config(["--stage", str(stage), *args], monkeypatch)
+        assert to_dict(cfg) == to_dict(p.cfg), stage
+        assert json.loads(json.dumps(to_dict(cfg))) == recorded, stage
+    no_memory = _train_config(["--stage", "3", *args, "--no-memory"], monkeypatch)
+    assert to_dict(no_memory) == to_dict(variant_config(p.cfg, "no_memory"))
+    # overrides win over the scaled budget in both
+    q = Pipeline(QuickstartOptions(out=tmp_path / "o", budget_scale=budget_scale, overrides=["train2.steps=7"])).cfg
+    t = _train_config(["--stage", "2", *args, "train2.steps=7", "--store", str(tmp_path / "o" / "data")], monkeypatch)
+    assert to_dict(t) == to_dict(q) and t.train2.steps == 7
+
+
+def test_a_run_recorded_before_the_quickstart_preset_still_resumes(tmp_path):
+    """A run started as `cpu` plus the quickstart's former overrides recorded preset "cpu": the name may differ on
+    resume (config.preset is exempt), every other field may not."""
+    import json
+
+    from himem.quickstart.run import Pipeline
+
+    out = tmp_path / "qs"
+    p = Pipeline(QuickstartOptions(out=out))
+    p.check_same_experiment()
+    f = out / ".done" / "experiment.json"
+    old = json.loads(f.read_text())
+    old["config"]["preset"] = "cpu"
+    f.write_text(json.dumps(old))
+    Pipeline(QuickstartOptions(out=out)).check_same_experiment()  # no error
+    old["config"]["data"]["image_size"] = 64
+    f.write_text(json.dumps(old))
+    with pytest.raises(ConfigError, match=r"config.data.image_size: 64 -> 32"):
+        Pipeline(QuickstartOptions(out=out)).check_same_experiment()
 
 
 def test_full_runs_every_single_arm_task():
@@ -243,11 +312,12 @@ def test_full_runs_every_single_arm_task():
 
 
 def test_budget_scale_multiplies_every_stage_and_overrides_still_win(tmp_path):
-    from himem.quickstart.run import Pipeline, budget_steps
+    from himem.config import budget_steps
+    from himem.quickstart.run import Pipeline
 
-    base = budget_steps(Pipeline(QuickstartOptions(out=tmp_path / "a", preset="cpu")).cfg)
+    base = budget_steps(Pipeline(QuickstartOptions(out=tmp_path / "a")).cfg)
     assert base["train3.steps"] == 2400 and base["policy.ground_steps"] > 0 and all(n > 0 for n in base.values())
-    p = Pipeline(QuickstartOptions(out=tmp_path / "b", preset="cpu", budget_scale=2.5, overrides=["train2.steps=7"]))
+    p = Pipeline(QuickstartOptions(out=tmp_path / "b", budget_scale=2.5, overrides=["train2.steps=7"]))
     got = budget_steps(p.cfg)
     assert got == {k: (7 if k == "train2.steps" else round(n * 2.5)) for k, n in base.items()}, got
     assert p.cfg.train3.batch_size == 8 and p.cfg.data.image_size == 32  # only step counts change
@@ -268,3 +338,4 @@ def test_full_scales_the_budget_by_its_tasks(tmp_path, monkeypatch):
     full, one, default = seen
     assert full.budget_scale == len(full.tasks) / 4 == 2.5 and full.eval_episodes == 100
     assert one.budget_scale == 1.0 and default.budget_scale == 1.0 and len(default.tasks) == 4
+    assert full.preset == one.preset == default.preset == "quickstart"

@@ -1,4 +1,4 @@
-"""Shared CLI helpers: build a HiMemConfig from --preset / --config plus ``key=value`` overrides."""
+"""Shared CLI helpers: build a HiMemConfig from --preset / --config, --budget-scale and ``key=value`` overrides."""
 
 from __future__ import annotations
 
@@ -7,13 +7,20 @@ import json
 import re
 from pathlib import Path
 
-from himem.config import PRESET_NAMES, HiMemConfig, apply_overrides, from_dict, get_preset
+from himem.config import PRESET_NAMES, HiMemConfig, apply_overrides, from_dict, get_preset, scaled_budget
 from himem.errors import ConfigError
 
 
-def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="cpu", help=f"named preset: {', '.join(PRESET_NAMES)} (default: cpu)")
+def add_config_arguments(p: argparse.ArgumentParser, budget: bool = False) -> None:
+    """--preset / --config / --store / KEY=VALUE; ``budget``: --budget-scale too (commands that train)."""
+    p.add_argument("--preset", default="cpu", help=f"named preset: {', '.join(PRESET_NAMES)} (default: cpu; `himem quickstart`'s "
+                                                   "config is quickstart)")
     p.add_argument("--config", default=None, help="a config.json (e.g. from a checkpoint) to start from instead of a preset")
+    if budget:
+        p.add_argument("--budget-scale", type=float, default=1.0,
+                       help="multiply the preset's (or --config's) optimizer steps: every stage, the skill discovery, the "
+                            "grounding and the teacher-forced warmups (himem.config.BUDGET_STEPS), before the KEY=VALUE "
+                            "overrides, which win; as `himem quickstart --budget-scale` (default 1)")
     p.add_argument("--store", default=None, help="episode store directory (sets data.store)")
     p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides, e.g. train1.steps=200 data.cameras=front,wrist (also accepted as --train1.steps=200 "
@@ -63,6 +70,9 @@ def load_config(args: argparse.Namespace) -> HiMemConfig:
         cfg = from_dict(HiMemConfig, d)
     else:
         cfg = get_preset(args.preset)
+    scale = vars(args).get("budget_scale", 1.0)  # only commands that train declare --budget-scale
+    if scale != 1.0:
+        cfg = apply_overrides(cfg, scaled_budget(cfg, scale))
     overrides = list(args.overrides) + list(getattr(args, "extra_overrides", []))
     if args.store:
         overrides.append(f"data.store={args.store}")

@@ -15,7 +15,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     scales = ", ".join(f"{t} {x:g}x" for t, x in DEFAULT_TASK_SCALE.items()) or "none"
 
     p.add_argument("--out", default="runs/quickstart", help="output directory (re-run the same command to resume)")
-    p.add_argument("--preset", default="cpu", help="config preset (default: cpu)")
+    p.add_argument("--preset", default="quickstart",
+                   help="config preset (default: quickstart, the cpu preset at the quickstart's budget; the same config as "
+                        "`himem train --preset quickstart` stage by stage)")
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma list of suite tasks")
     p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"comma list from {', '.join(VARIANTS)}")
     p.add_argument("--episodes", default=None, metavar="N[,TASK=N...]",
@@ -33,8 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="every single-arm task and every ablation, 100 evaluation episodes, training steps scaled by the "
                         "number of tasks over the default's (--budget-scale); hours on a CPU")
     p.add_argument("--budget-scale", type=float, default=None,
-                   help="multiply the preset's training steps of every stage (default 1; --full: tasks / "
-                        f"{len(DEFAULT_TASKS)}); explicit KEY=VALUE step overrides still win")
+                   help="multiply the preset's training steps of every stage (himem.config.BUDGET_STEPS; default 1; "
+                        f"--full: tasks / {len(DEFAULT_TASKS)}); explicit KEY=VALUE step overrides still win")
     p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
 
 

@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "config changes take effect, the data stays the checkpoint's (its normalisation stats and "
                         "train/val split; episodes added to the store since are not trained on)")
     p.add_argument("--no-memory", action="store_true", help="Stage III ablation: no memory bank (c^m = 0), everything else equal")
-    add_config_arguments(p)
+    add_config_arguments(p, budget=True)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -1,7 +1,9 @@
-"""The top-level config and the named presets (``tiny``, ``cpu``, ``paper``).
+"""The top-level config and the named presets (``tiny``, ``cpu``, ``quickstart``, ``paper``).
 
 ``HiMemConfig`` composes one section per component; each section module owns its dataclass and
-its per-preset values (``PRESETS``), so a preset is assembled here without one giant file.
+its per-preset values (``PRESETS``), so a preset is assembled here without one giant file. ``quickstart`` is the cpu
+preset with the changes ``himem quickstart`` trains with, listed in ``_quickstart``. The step budget of any config is
+scaled in one operation (``himem.config.budget``: ``--budget-scale``).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from himem.config import policy as _policy
 from himem.config import skills as _skills
 from himem.config import tokenizer as _tok
 from himem.config.base import apply_overrides, check, closest, from_dict, to_dict
+from himem.config.budget import BUDGET_STEPS, budget_steps, scaled_budget
 from himem.config.data import DataConfig
 from himem.config.flow import FlowConfig
 from himem.config.memory import MemoryConfig
@@ -26,6 +29,7 @@ from himem.config.train import TrainConfig
 from himem.errors import ConfigError
 
 __all__ = [
+    "BUDGET_STEPS",
     "PRESET_NAMES",
     "DataConfig",
     "FlowConfig",
@@ -36,9 +40,11 @@ __all__ = [
     "TokenizerConfig",
     "TrainConfig",
     "apply_overrides",
+    "budget_steps",
     "check",
     "from_dict",
     "get_preset",
+    "scaled_budget",
     "to_dict",
 ]
 
@@ -59,9 +65,6 @@ class HiMemConfig:
 
     def __post_init__(self):
         check(self.seed >= 0, "seed", f"expected >= 0, got {self.seed}")
-
-    def train_for(self, stage: int) -> TrainConfig:
-        return {1: self.train1, 2: self.train2, 3: self.train3}[stage]
 
 
 def _tiny() -> HiMemConfig:
@@ -85,6 +88,32 @@ def _cpu() -> HiMemConfig:
     )
 
 
+def _quickstart() -> HiMemConfig:
+    """``himem quickstart``'s experiment: the cpu preset on 32 px frames, Stage III on whole episodes, and a step budget
+    that fits the whole quickstart in about 30 min on 2 CPU cores: short Stage I and II, and most of the time in
+    Stage III, where the memory tasks are learned (how each number was chosen: docs/stage3.md "Where the cpu and
+    quickstart settings come from").
+
+    Throughput on 2 cores (denormals flushed, 200 noisy demonstrations per task): Stage I ~17 it/s (B=32), Stage II
+    pretraining ~6 it/s (B=32), Stage III ~3.3 it/s teacher-forced and ~2.4 it/s after the warmup (himem; no_memory
+    ~3.7 it/s), B=8 whole episodes in length-grouped, trimmed batches.
+    """
+    cpu = _cpu()
+    r = dataclasses.replace
+    return r(
+        cpu,
+        preset="quickstart",
+        # window=0: Stage III trains on whole episodes. The bank starts empty at every window start, so a window must
+        # hold both the cue and the step that needs it (put_back_block spans ~80 steps).
+        data=r(cpu.data, image_size=32, window=0),
+        train1=r(cpu.train1, steps=300, batch_size=32),
+        skills=r(cpu.skills, steps=300),
+        train2=r(cpu.train2, steps=600, batch_size=32),
+        train3=r(cpu.train3, steps=2400, batch_size=8),
+        memory=r(cpu.memory, teacher_warmup_steps=300),
+    )
+
+
 def _paper() -> HiMemConfig:
     return HiMemConfig(
         preset="paper",
@@ -96,7 +125,7 @@ def _paper() -> HiMemConfig:
     )
 
 
-_PRESETS = {"tiny": _tiny, "cpu": _cpu, "paper": _paper}
+_PRESETS = {"tiny": _tiny, "cpu": _cpu, "quickstart": _quickstart, "paper": _paper}
 PRESET_NAMES = tuple(_PRESETS)
 
 

@@ -7,7 +7,7 @@ app_ft_loss (L_ft), app_gate_loss (L_gate), app_teacher_memory / app_teacher_tok
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from himem.config.base import check
 
@@ -126,8 +126,3 @@ PRESETS = {
     "paper": MemoryConfig(token_dim=256, max_tokens=16, heads=8, attn_dim=256, gate_hidden=256, teacher_warmup_steps=5000,
                           decoder_hidden=512, decoder_layers=2),
 }
-
-
-def no_memory(cfg: MemoryConfig) -> MemoryConfig:
-    """The --no-memory ablation of a memory section: everything equal except the bank."""
-    return replace(cfg, enabled=False)

@@ -246,13 +246,13 @@ class ObservationEncoder(nn.Module):
         self.proprio = nn.Sequential(nn.Linear(proprio_dim, d), nn.SiLU(), nn.Linear(d, d), nn.LayerNorm(d))
         self.text = TextEncoder(d, kind=policy_cfg.text_kind)
         self.spatial_stage = int(policy_cfg.spatial_stage)
-        self.spatial_source = getattr(policy_cfg, "spatial_source", "stage")
+        self.spatial_source = policy_cfg.spatial_source
         self.spatial = None  # the instruction-queried readout (pixels: PixelQuery; stage: SpatialQuery)
         self.spatial_stage_query = None  # spatial_source=both: the stage-map readout beside the pixel one
         if policy_cfg.spatial_queries > 0 and self.spatial_source in ("pixels", "both"):
             self.spatial = PixelQuery(d, policy_cfg.spatial_queries, cameras, image_size,
-                                      palette=getattr(policy_cfg, "spatial_palette", 0),
-                                      chain=getattr(policy_cfg, "spatial_chain", False))
+                                      palette=policy_cfg.spatial_palette,
+                                      chain=policy_cfg.spatial_chain)
             if self.spatial_source == "both":
                 self.spatial_stage_query = SpatialQuery(self.vision.stage_channels(self.spatial_stage), d, policy_cfg.spatial_queries)
         elif policy_cfg.spatial_queries > 0:
@@ -260,7 +260,7 @@ class ObservationEncoder(nn.Module):
         self.fuse = nn.Sequential(nn.Linear(self.num_tokens * d, d), nn.SiLU(), nn.Linear(d, d), nn.LayerNorm(d))
         # policy.ground_freeze: the grounding warmup's parameters stay as it left them (stages/grounding.py unfreezes them
         # for the warmup itself); set at construction, so Stage III's copy of the encoder is frozen the same way
-        self.grounding_frozen = bool(getattr(policy_cfg, "ground_freeze", False))
+        self.grounding_frozen = bool(policy_cfg.ground_freeze)
         if self.grounding_frozen:
             for prm in self.grounding_parameters():
                 prm.requires_grad_(False)

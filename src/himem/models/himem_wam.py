@@ -131,7 +131,7 @@ class HiMemWAM(nn.Module):
         self.memory = GatedMemory(cfg.memory, d, spec.skill_dim, spec.latent_dim) if cfg.memory.enabled else None
         self.spatial_read = None
         if cfg.memory.enabled and cfg.memory.spatial_read > 0:
-            pixels = getattr(cfg.policy, "spatial_source", "stage") == "pixels"
+            pixels = cfg.policy.spatial_source == "pixels"
             ch = 3 if pixels else self.encoder.vision.stage_channels(cfg.policy.spatial_stage)
             self.spatial_read = MemorySpatialRead(ch, d, cfg.memory.spatial_read, len(cfg.data.cameras),
                                                   pixels_of=cfg.data.image_size if pixels else 0)
@@ -251,7 +251,7 @@ class HiMemWAM(nn.Module):
             if not self.mcfg.freeze_encoder:
                 raise DataError("batch carries cached encoder features but memory.freeze_encoder=false; the encoder would "
                                 "not be trained: set memory.freeze_encoder=true or memory.cache_features=false")
-            if getattr(self.cfg.policy, "planner_obs_tokens", False):
+            if self.cfg.policy.planner_obs_tokens:
                 from himem.models.planner import OBS_TOKENS
 
                 obs[OBS_TOKENS] = _require(obs, OBS_FEATURE_TOKENS, "cached encoder tokens for planner_obs_tokens")
@@ -265,7 +265,7 @@ class HiMemWAM(nn.Module):
         return self._encode(obs, mask)
 
     def _encode(self, obs: dict, mask: Tensor | None = None) -> Tensor:
-        want_tokens = getattr(self.cfg.policy, "planner_obs_tokens", False)
+        want_tokens = self.cfg.policy.planner_obs_tokens
         stem = obs.get(OBS_CONV_STEM)  # cached output of the frozen conv stages (stage3.StemSource), if any
         if stem is not None:
             frozen = self.mcfg.freeze_conv_stages
@@ -329,7 +329,7 @@ class HiMemWAM(nn.Module):
         l_act = self.action_decoder.loss(out.act, tg["act"], tg["act_mask"])
         l_plan = masked_mean((out.z_h - tg["zh"]).pow(2).mean(-1), tg["zh_mask"])  # Eq. app_plan_loss
         l_exec = masked_mean((out.z_l - tg["zl"]).pow(2).mean(-1), tg["zl_mask"])  # Eq. app_exec_loss (valid suffix)
-        pw = torch.tensor(float(getattr(self.cfg.policy, "boundary_pos_weight", 1.0)), device=out.b_logit.device)
+        pw = torch.tensor(float(self.cfg.policy.boundary_pos_weight), device=out.b_logit.device)
         bce = F.binary_cross_entropy_with_logits(out.b_logit, tg["b"], pos_weight=pw, reduction="none")
         l_bd = masked_mean(bce, tg["b_mask"])  # Eq. app_bd_loss, positives weighted exactly as in Stage II
         loss = l_act + m.alpha_h * l_plan + m.alpha_l * l_exec + m.alpha_b * l_bd

@@ -18,7 +18,7 @@ from multiprocessing import parent_process as mp_parent_process
 from pathlib import Path
 from typing import Any
 
-from himem.config import HiMemConfig, apply_overrides, get_preset, to_dict
+from himem.config import HiMemConfig, apply_overrides, get_preset, scaled_budget, to_dict
 from himem.data.store import EpisodeStore, atomic_write_text
 from himem.errors import ConfigError
 from himem.workers import watch_parent
@@ -34,45 +34,11 @@ DEFAULT_VARIANTS = ("himem", "no_memory")
 # (docs/stage3.md "Where the cpu and quickstart settings come from").
 DEFAULT_TASK_SCALE: dict[str, float] = {"observe_and_pick_up": 3.0}
 
-# The quickstart's compute budget per preset, applied before the user's overrides (which win). It aims at 30 min on 2
-# CPU cores: 32 px frames, short Stage I and II, and most of the time in Stage III, where the memory tasks are learned
-# (how each number was chosen: docs/stage3.md "Where the cpu and quickstart settings come from"). On 2 cores, with
-# denormals flushed (see Pipeline.__init__) and 200 noisy demonstrations per task: Stage I ~17 it/s (B=32), Stage II
-# pretraining ~6 it/s (B=32), Stage III ~3.3 it/s teacher-forced and ~2.4 it/s after warmup (himem; no_memory
-# ~3.7 it/s), B=8 whole episodes in length-grouped, trimmed batches.
-# data.window=0 trains Stage III on whole episodes (the bank starts empty at every window start, so a window must
-# hold both the cue and the step that needs it: put_back_block spans ~80 steps).
-PRESET_OVERRIDES: dict[str, list[str]] = {
-    "cpu": [
-        "data.image_size=32", "data.window=0",
-        "train1.steps=300", "train1.batch_size=32",
-        "skills.steps=300", "train2.steps=600", "train2.batch_size=32",
-        "train3.steps=2400", "train3.batch_size=8", "memory.teacher_warmup_steps=300",
-    ],
-}
-
-
-# The optimizer-step counts that QuickstartOptions.budget_scale multiplies (section.field of HiMemConfig).
-BUDGET_STEPS = ("train1.steps", "skills.steps", "policy.ground_steps", "train2.steps", "train3.steps",
-                "memory.teacher_warmup_steps")
-
-
-def budget_steps(cfg: HiMemConfig) -> dict[str, int]:
-    """{section.field: cfg's value} for every BUDGET_STEPS count."""
-    return {key: getattr(getattr(cfg, key.split(".")[0]), key.split(".")[1]) for key in BUDGET_STEPS}
-
-
-def scaled_budget(cfg: HiMemConfig, scale: float) -> list[str]:
-    """Overrides that multiply ``cfg``'s BUDGET_STEPS by ``scale`` (rounded; a step count >= 1 stays >= 1, 0 stays 0)."""
-    if scale == 1.0:
-        return []
-    return [f"{key}={max(1, round(n * scale)) if n > 0 else 0}" for key, n in budget_steps(cfg).items()]
-
 
 @dataclass
 class QuickstartOptions:
     out: Path  # output directory
-    preset: str = "cpu"  # config preset for all stages
+    preset: str = "quickstart"  # config preset for all stages (himem.config: the cpu preset at the quickstart's budget)
     tasks: tuple[str, ...] = DEFAULT_TASKS  # suite tasks (one shared multi-task store)
     variants: tuple[str, ...] = DEFAULT_VARIANTS  # stage-3 variants to train and evaluate
     episodes: int = 200  # demonstrations per task (collected with execution noise: himem collect --noise)
@@ -86,9 +52,9 @@ class QuickstartOptions:
     parallel_variants: int = 2  # Stage III variants trained at once, each in its own process with cores / n threads
     #                             (small convs gain little from a second thread: see the timing note in Pipeline.stage3)
     overrides: list[str] = field(default_factory=list)  # extra config overrides (key=value)
-    budget_scale: float = 1.0  # multiplies the preset's optimizer steps (BUDGET_STEPS: every stage, the grounding and the
-    #                            teacher-forced warmups) before `overrides`, which win; --full sets it to the number of
-    #                            tasks over the default's 4, so that every task gets the updates it gets in the default run
+    budget_scale: float = 1.0  # multiplies the preset's optimizer steps (himem.config.BUDGET_STEPS: every stage, the grounding
+    #                            and the teacher-forced warmups) before `overrides`, which win; --full sets it to the number
+    #                            of tasks over the default's 4, so that every task gets the updates it gets in the default run
     progress: bool = True
 
     def __post_init__(self):
@@ -134,9 +100,10 @@ class QuickstartOptions:
         return max(2, round(self.episodes * self.task_scale.get(task, 1.0)))
 
 
-# Fields of .done/experiment.json a resumed run may change: where the store lives (it follows --out), and any field
-# named for how the work is scheduled rather than what is trained.
-RESUME_EXEMPT_KEYS = ("config.data.store",)
+# Fields of .done/experiment.json a resumed run may change: where the store lives (it follows --out), the preset's name
+# (a run started as `cpu` plus the quickstart's budget is the `quickstart` preset now: every other field still has to
+# match), and any field named for how the work is scheduled rather than what is trained.
+RESUME_EXEMPT_KEYS = ("config.data.store", "config.preset")
 RESUME_EXEMPT_SUFFIXES = (".threads", ".workers", ".num_workers", ".device", ".save_every", ".log_every", ".keep_last")
 
 
@@ -176,7 +143,7 @@ class Pipeline:
         self._wall_file = self.done / "wall_seconds"
         self._wall_base = float(self._wall_file.read_text()) if self._wall_file.exists() else 0.0
         self._t0 = time.time()
-        cfg = apply_overrides(get_preset(opts.preset), [f"data.store={self.data}", *PRESET_OVERRIDES.get(opts.preset, [])])
+        cfg = apply_overrides(get_preset(opts.preset), [f"data.store={self.data}"])
         self.cfg: HiMemConfig = apply_overrides(cfg, [*scaled_budget(cfg, opts.budget_scale), *opts.overrides])
         self.image_size = self.cfg.data.image_size  # frames are rendered at the size the models train on
 

@@ -207,7 +207,7 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
     from himem.train.resume import ResumeRules
 
     p = cfg.policy
-    w_col = getattr(p, "ground_colour_weight", 0.0)
+    w_col = p.ground_colour_weight
     model = GroundingModel(encoder, len(cfg.memory.position_dims), colour_weight=w_col)
     col = {"colour_of": encoder.spatial, "colour_camera": p.ground_colour_camera} if w_col > 0 else {}
     ds = GroundingFrames(store, train_eps, cfg.data.cameras, cfg.data.image_size, cfg.memory, p.ground_frames, **col)

@@ -274,7 +274,7 @@ class _ArraySource:
 
 def use_feature_cache(cfg: HiMemConfig) -> bool:
     """Cached features need a frozen encoder and a planner that reads no raw images (the small one)."""
-    return cfg.memory.freeze_encoder and cfg.memory.cache_features and getattr(cfg.policy, "planner", "small") == "small"
+    return cfg.memory.freeze_encoder and cfg.memory.cache_features and cfg.policy.planner == "small"
 
 
 def use_stem_cache(cfg: HiMemConfig) -> bool:
@@ -284,7 +284,7 @@ def use_stem_cache(cfg: HiMemConfig) -> bool:
     if not (n and cfg.memory.cache_features) or cfg.memory.freeze_encoder:  # (a frozen encoder caches x_t instead)
         return False
     pol = cfg.policy
-    if getattr(pol, "spatial_queries", 0) and getattr(pol, "spatial_source", "stage") != "pixels":
+    if pol.spatial_queries and pol.spatial_source != "pixels":
         return range(len(pol.image_widths))[pol.spatial_stage] >= n
     return True
 
@@ -417,7 +417,7 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     full["_stage3"]["stem_cache"] = use_stem_cache(cfg)
     if use_feature_cache(cfg):  # encode every frame once with the frozen encoder; train without images
         feats = FeatureSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, stats, train_eps,
-                              tokens=bool(getattr(cfg.policy, "planner_obs_tokens", False)), progress=progress)
+                              tokens=cfg.policy.planner_obs_tokens, progress=progress)
         sources.update(feats.sources())
     ds = build_dataset(cfg, store, stats, train_eps, sources, load_images=not use_feature_cache(cfg))
     if use_stem_cache(cfg):  # the frozen conv stages run once per frame (on the frames the dataset holds), not per step
