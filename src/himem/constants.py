@@ -21,7 +21,7 @@ OBS_INSTRUCTION = "observation.instruction"  # list[str] of length B
 OBS_INSTRUCTION_ID = "observation.instruction_id"  # (B,) long, index into the store's instruction vocabulary
 ACTIONS = "action"  # (B, K, A) normalized
 ACTIONS_MASK = "action_mask"  # (B, K) bool: labelled AND inside the episode
-PAD_MASK = "pad_mask"  # (B, K) bool: True where the step lies inside the episode (False = padding)
+IN_EPISODE_MASK = "in_episode_mask"  # (B, K) bool: True where the step lies inside the episode (False = padding past its end)
 TIMESTEP = "timestep"  # (B, K) long: step index inside the episode (clamped at the ends)
 EPISODE_INDEX = "episode_index"  # (B,) long
 EPISODE_LENGTH = "episode_length"  # (B,) long

@@ -33,7 +33,7 @@ def test_window_padding_and_masks(store):
     ds = WindowDataset(store, ["front", "wrist"], length=5, image_size=16, stats=stats, sources={"z": HalfSource(store)})
     assert len(ds) == 36  # one window per start step
     item = ds[9]  # episode 0, start 9: steps 9, 10, 11 inside, 2 padded
-    assert item[C.PAD_MASK].tolist() == [True, True, True, False, False]
+    assert item[C.IN_EPISODE_MASK].tolist() == [True, True, True, False, False]
     assert item[C.ACTIONS_MASK].tolist() == [True, True, True, False, False]
     assert torch.all(item[C.ACTIONS][3:] == 0)
     assert item[C.OBS_IMAGES].shape == (5, 2, 3, 16, 16)
@@ -49,7 +49,7 @@ def test_action_free_steps_are_masked(store):
     for k in range(len(ds)):
         it = ds[k]
         assert not it[C.ACTIONS_MASK].any() and torch.all(it[C.ACTIONS] == 0)
-        assert it[C.PAD_MASK].any()
+        assert it[C.IN_EPISODE_MASK].any()
 
 
 def test_normalization_uses_saved_stats(store):

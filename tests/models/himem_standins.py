@@ -91,14 +91,14 @@ def make_batch(cfg, B: int = 2, L: int = 20, seed: int = 0, proprio_dim: int = 3
     V, S = len(cfg.data.cameras), cfg.data.image_size
     D_l, D_h = cfg.tokenizer.latent_dim, cfg.skills.skill_dim
     valid = valid or [L] * B
-    pad = torch.zeros(B, L, dtype=torch.bool)
+    inside = torch.zeros(B, L, dtype=torch.bool)
     for b, n in enumerate(valid):
-        pad[b, :n] = True
+        inside[b, :n] = True
     b_bar = torch.zeros(B, L)
     b_bar[:, ::boundary_every] = 1.0
-    amask = pad.clone()
+    amask = inside.clone()
     amask[0, 1] = False  # one unlabelled step
-    lat_mask = pad.clone()
+    lat_mask = inside.clone()
     for b, n in enumerate(valid):
         lat_mask[b, max(0, n - 1):] = False  # Z^l has T-1 rows
     return {
@@ -106,7 +106,7 @@ def make_batch(cfg, B: int = 2, L: int = 20, seed: int = 0, proprio_dim: int = 3
         C.OBS_PROPRIO: torch.randn(B, L, proprio_dim, generator=g),
         C.ACTIONS: torch.randn(B, L, action_dim, generator=g) * amask[..., None],
         C.ACTIONS_MASK: amask,
-        C.PAD_MASK: pad,
+        C.IN_EPISODE_MASK: inside,
         C.TIMESTEP: torch.arange(L).repeat(B, 1),
         C.EPISODE_INDEX: torch.arange(B),
         C.EPISODE_LENGTH: torch.tensor(valid),

@@ -55,7 +55,7 @@ def test_after_warmup_fixed_point_equals_sequential():
     assert 0 < int(p.written.sum()) < p.written.numel()
     assert_outputs_equal(p, s)
     # writes come from the model's own gate: alpha^w > eta, and never on padding
-    step = b[C.PAD_MASK][:, : p.written.shape[1]]
+    step = b[C.IN_EPISODE_MASK][:, : p.written.shape[1]]
     assert torch.equal(p.written, (torch.sigmoid(p.write_logit) > cfg.memory.write_threshold) & step)
 
 

@@ -17,14 +17,14 @@ torch.set_num_threads(1)
 
 def _batch(B=2, L=6, V=2, S=32, P=4, D_l=8, D_h=16, lengths=(6, 6)):
     g = torch.Generator().manual_seed(0)
-    pad = torch.zeros(B, L, dtype=torch.bool)
+    inside = torch.zeros(B, L, dtype=torch.bool)
     lat_m = torch.zeros(B, L, dtype=torch.bool)
     for b, n in enumerate(lengths):
-        pad[b, :n] = True
+        inside[b, :n] = True
         lat_m[b, : n - 1] = True  # Z^l has T-1 rows
     return {
         C.OBS_IMAGES: torch.rand(B, L, V, 3, S, S, generator=g), C.OBS_PROPRIO: torch.randn(B, L, P, generator=g),
-        C.OBS_INSTRUCTION: ["pick the cube", "open the drawer"][:B], C.PAD_MASK: pad,
+        C.OBS_INSTRUCTION: ["pick the cube", "open the drawer"][:B], C.IN_EPISODE_MASK: inside,
         C.LATENT_L: torch.randn(B, L, D_l, generator=g) * lat_m[..., None], f"{C.LATENT_L}_mask": lat_m,
         C.LATENT_H: torch.randn(B, L, D_h, generator=g) * lat_m[..., None], f"{C.LATENT_H}_mask": lat_m,
         C.BOUNDARY: (torch.rand(B, L, generator=g) < 0.3).float() * lat_m, f"{C.BOUNDARY}_mask": lat_m,

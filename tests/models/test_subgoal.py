@@ -48,7 +48,7 @@ def _cfg(**kw):
 
 def _batch(cfg, **kw):
     b = make_batch(cfg, **kw)
-    L = b[C.PAD_MASK].shape[1]
+    L = b[C.IN_EPISODE_MASK].shape[1]
     b[C.ACTIONS][..., 1] = torch.where((torch.arange(L) // 5) % 2 == 0, -1.0, 1.0)  # grasp / release every 5 steps
     return b
 

@@ -27,13 +27,13 @@ def make_batch(B=5, labelled=(1, 1, 0, 1, 0), valid=(1, 1, 1, 1, 0), seed=0) -> 
     lab = torch.tensor(labelled, dtype=torch.bool)
     val = torch.tensor(valid, dtype=torch.bool)
     flow_mask = torch.stack([val, torch.zeros(B, dtype=torch.bool)], 1)  # row 1 of a length-2 window is never used
-    pad = torch.stack([torch.ones(B, dtype=torch.bool), val], 1)
+    inside = torch.stack([torch.ones(B, dtype=torch.bool), val], 1)
     return {
         C.OBS_IMAGES: torch.rand(B, 2, V, 3, H, H, generator=g),
         C.OBS_PROPRIO: torch.randn(B, 2, P, generator=g),
         C.ACTIONS: torch.randn(B, 2, A, generator=g) * torch.stack([lab, lab], 1)[..., None],
         C.ACTIONS_MASK: torch.stack([lab & val, lab & val], 1),
-        C.PAD_MASK: pad,
+        C.IN_EPISODE_MASK: inside,
         C.FLOW: torch.randn(B, 2, V, 2, S, S, generator=g) * 0.05,
         f"{C.FLOW}_mask": flow_mask,
         C.OBS_INSTRUCTION: ["pick up the cup", "open the drawer", "pick up the cup", "", "stack blocks"][:B],

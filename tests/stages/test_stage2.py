@@ -178,7 +178,7 @@ def test_padded_steps_skip_the_encoder_without_changing_the_loss(setup):
                                stage2.SkillLabelSource(run / "skills"))
     T = store.info(0).length
     batch = default_collate([ds[ds.index.index((0, T - 3))], ds[ds.index.index((1, 0))]])
-    assert not batch[C.PAD_MASK].all()  # the first window runs past the episode's end
+    assert not batch[C.IN_EPISODE_MASK].all()  # the first window runs past the episode's end
     torch.manual_seed(0)
     pol = stage2.LatentPolicy(cfg, proprio_dim=4)
     frames = []
@@ -191,7 +191,7 @@ def test_padded_steps_skip_the_encoder_without_changing_the_loss(setup):
     loss_all, _ = pol(batch)
     grads_all = torch.autograd.grad(loss_all, list(pol.parameters()), allow_unused=True)
     W = ds.L - cfg.data.chunk + 1
-    assert frames == [int(batch[C.PAD_MASK][:, :W].sum()) * len(cfg.data.cameras)] and frames[0] < 2 * W * len(cfg.data.cameras)
+    assert frames == [int(batch[C.IN_EPISODE_MASK][:, :W].sum()) * len(cfg.data.cameras)] and frames[0] < 2 * W * len(cfg.data.cameras)
     torch.testing.assert_close(loss, loss_all)
     for a, b in zip(grads, grads_all, strict=True):
         if a is not None:

@@ -1,7 +1,7 @@
 """Window sampler: fixed-length windows of L steps, padded and masked at episode ends.
 
 One item per (episode, start step s) with s in [0, T-1]. Steps past the end of the episode are
-padding: ``PAD_MASK`` is False there, the arrays repeat the last valid row (images, proprio) or
+padding: ``IN_EPISODE_MASK`` is False there, the arrays repeat the last valid row (images, proprio) or
 are zero (actions, sources), and ``ACTIONS_MASK`` is False (so padding and action-free steps never
 reach an action loss). Per-step sources (flow, latents, skill labels) may have fewer rows than
 the episode (Z^l has T-1); each source gets its own ``<key>_mask``.
@@ -107,16 +107,16 @@ class WindowDataset(Dataset):
             ep = self._load(i, s, e)
             sl = slice(0, e - s)
         n = e - s
-        pad = np.zeros(self.L, bool)
-        pad[:n] = True
+        inside = np.zeros(self.L, bool)
+        inside[:n] = True
         proprio = _pad_rows(ep.proprio[sl], self.L, "edge")
         action = _pad_rows(ep.action[sl], self.L, "zero")
-        amask = _pad_rows(ep.action_mask[sl], self.L, "zero") & pad
+        amask = _pad_rows(ep.action_mask[sl], self.L, "zero") & inside
         item: dict[str, Any] = {
             C.OBS_PROPRIO: torch.from_numpy(self.norm.normalize(C.PROPRIO, proprio).astype(np.float32)),
             C.ACTIONS: torch.from_numpy((self.norm.normalize(C.ACTION, action) * amask[:, None]).astype(np.float32)),
             C.ACTIONS_MASK: torch.from_numpy(amask),
-            C.PAD_MASK: torch.from_numpy(pad),
+            C.IN_EPISODE_MASK: torch.from_numpy(inside),
             C.TIMESTEP: torch.from_numpy(np.minimum(np.arange(s, s + self.L), T - 1)),
             C.EPISODE_INDEX: torch.tensor(i),
             C.EPISODE_LENGTH: torch.tensor(T),

@@ -211,21 +211,21 @@ class HiMemWAM(nn.Module):
         K = self.chunk
         if C.OBS_IMAGES not in batch and OBS_FEATURES not in batch:
             _require(batch, C.OBS_IMAGES, "camera frames")
-        L = batch[C.PAD_MASK].shape[1]
+        L = batch[C.IN_EPISODE_MASK].shape[1]
         if L < K:
             raise DataError(f"batch: window length {L} < chunk K={K}; use WindowDataset(length=data.window + K - 1)")
         W = L - K + 1
-        pad = batch[C.PAD_MASK].bool()
-        act, act_mask = chunk_targets(batch[C.ACTIONS], batch[C.ACTIONS_MASK].bool() & pad, K)  # (B,W,K,A), (B,W,K)
+        inside = batch[C.IN_EPISODE_MASK].bool()
+        act, act_mask = chunk_targets(batch[C.ACTIONS], batch[C.ACTIONS_MASK].bool() & inside, K)  # (B,W,K,A), (B,W,K)
         zl = _require(batch, C.LATENT_L, "Stage I latents Z^l")
-        zl_valid = batch[f"{C.LATENT_L}_mask"].bool() & pad  # (B, L): z^l_t exists (t <= T-2) and inside
+        zl_valid = batch[f"{C.LATENT_L}_mask"].bool() & inside  # (B, L): z^l_t exists (t <= T-2) and inside
         zl_chunk, zl_mask = chunk_targets(zl, zl_valid, K)  # (B,W,K,D_l), (B,W,K)
         zl_mask = zl_mask & zl_valid[:, :W, None]  # as Stage II: a step without its own transition has no latent target
-        step = pad[:, :W]  # (B, W) decision step inside the episode
+        step = inside[:, :W]  # (B, W) decision step inside the episode
         sub = {}
         if self.subgoal is not None:  # positions at the next J gripper events after t (models/subgoal.py)
             _require(batch, C.OBS_PROPRIO, "proprio (the subgoal targets' positions)")
-            sub_t, sub_m = batch_targets(batch, self.mcfg, W, pad)  # (B, W, J, P), (B, W, J)
+            sub_t, sub_m = batch_targets(batch, self.mcfg, W, inside)  # (B, W, J, P), (B, W, J)
             sub = {"sub": sub_t, "sub_mask": sub_m}
         return sub | {
             "W": W,

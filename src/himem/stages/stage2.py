@@ -270,31 +270,31 @@ class LatentPolicy(nn.Module):
         W = L - self.K + 1  # decision steps with a full K-window of targets in this sample
         if W < 1:
             raise DataError(f"LatentPolicy: window of {L} steps is shorter than chunk K={self.K}; set policy.window >= data.chunk")
-        pad = batch[C.PAD_MASK].bool()  # (B, L)
+        inside = batch[C.IN_EPISODE_MASK].bool()  # (B, L)
         instr = list(batch[C.OBS_INSTRUCTION])
         # padded steps skip the conv encoder (their outputs are masked out of every loss)
-        x, tokens = self.encoder(images[:, :W], proprio[:, :W], instr, return_tokens=True, mask=pad[:, :W])  # (B, W, D), (B, W, N, D)
+        x, tokens = self.encoder(images[:, :W], proprio[:, :W], instr, return_tokens=True, mask=inside[:, :W])  # (B, W, D), (B, W, N, D)
         c_m = torch.zeros_like(x)  # memory disabled in Stage II: c^m = 0, x~ = x
         obs = {OBS_TOKENS: tokens, C.OBS_IMAGES: images[:, :W], C.OBS_PROPRIO: proprio[:, :W], C.OBS_INSTRUCTION: instr}
         plan = self.planner(x, c_m, obs)  # z_h (B, W, D_h), b_logit (B, W)
 
         # L_plan over steps that have a transition (t <= T-2)
         zh_t = batch[C.LATENT_H][:, :W].float()
-        m_h = batch[f"{C.LATENT_H}_mask"][:, :W].bool() & pad[:, :W]
+        m_h = batch[f"{C.LATENT_H}_mask"][:, :W].bool() & inside[:, :W]
         l_plan = _masked_mean(((plan.z_h - zh_t) ** 2).mean(-1), m_h)
 
         # L_exec over the valid suffix of every K-chunk
         z_in = plan.z_h if self.pcfg.executor_input == "predicted" else zh_t
         zl_hat = self.executor(x, z_in)  # (B, W, K, D_l)
         zl = batch[C.LATENT_L].float()
-        m_l = batch[f"{C.LATENT_L}_mask"].bool() & pad  # (B, L): z^l_t exists (t <= T-2) and inside
+        m_l = batch[f"{C.LATENT_L}_mask"].bool() & inside  # (B, L): z^l_t exists (t <= T-2) and inside
         tgt, m_chunk = chunk_targets(zl, m_l, self.K)  # (B, W, K, D_l), (B, W, K)
         m_chunk = m_chunk & m_l[:, :W, None]  # a decision step without its own transition contributes nothing
         l_exec = _masked_mean(((zl_hat - tgt) ** 2).mean(-1), m_chunk)
 
         # L_bd: BCE(bhat, bbar), positives weighted (boundaries are rare)
         b_t = batch[C.BOUNDARY][:, :W].float()
-        m_b = batch[f"{C.BOUNDARY}_mask"][:, :W].bool() & pad[:, :W]
+        m_b = batch[f"{C.BOUNDARY}_mask"][:, :W].bool() & inside[:, :W]
         pw = torch.tensor(self.pcfg.boundary_pos_weight, device=b_t.device)
         bce = F.binary_cross_entropy_with_logits(plan.b_logit.float(), b_t, pos_weight=pw, reduction="none")
         l_bd = _masked_mean(bce, m_b)
@@ -305,7 +305,7 @@ class LatentPolicy(nn.Module):
         if self.subgoal is not None:  # positions at the next J gripper events inside the window (models/subgoal.py)
             from himem.models.subgoal import batch_targets
 
-            sub_t, sub_m = batch_targets(batch, self.mcfg, W, pad)  # (B, W, J, P), (B, W, J)
+            sub_t, sub_m = batch_targets(batch, self.mcfg, W, inside)  # (B, W, J, P), (B, W, J)
             l_sub = _masked_mean(((self.subgoal(x) - sub_t) ** 2).mean(-1), sub_m)
             loss = loss + p.lambda_sub * l_sub
             extra["subgoal"] = float(l_sub.detach())

@@ -307,9 +307,9 @@ def trim_collate(chunk: int) -> Callable[[list[dict]], dict]:
 
     def collate(items: list[dict]) -> dict:
         batch = default_collate(items)
-        pad = batch[C.PAD_MASK]  # (B, L)
-        L = pad.shape[1]
-        valid = pad.any(0).nonzero()
+        inside = batch[C.IN_EPISODE_MASK]  # (B, L)
+        L = inside.shape[1]
+        valid = inside.any(0).nonzero()
         keep = min(L, (int(valid.max()) + 1 if valid.numel() else 1) + chunk - 1)
         if keep < L:
             batch = {k: (v[:, :keep] if hasattr(v, "ndim") and v.ndim >= 2 and v.shape[1] == L else v) for k, v in batch.items()}
