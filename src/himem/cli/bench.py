@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-HELP = "run an external benchmark end to end from its own environment (metaworld: MT10)"
 CONFIG_OVERRIDES = True
 
 

@@ -28,8 +28,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-HELP = "record scripted-expert demonstrations into a store"
-
 _W: dict[str, Any] = {}  # per-process env, expert and store
 ATTEMPTS_LOG = "collect_attempts.jsonl"  # in the store: one JSON line per expert rollout of every run
 DEFAULT_NOISE, DEFAULT_NOISE_PROB = 0.01, 0.5  # execution noise of `himem collect` (see record_episode)

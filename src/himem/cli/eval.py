@@ -10,8 +10,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-HELP = "roll a policy out closed loop on the built-in suite (seeds disjoint from collection)"
-
 
 def add_arguments(p) -> None:
     from himem.eval.runner import default_workers

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "store Stage-I posterior means Z^l per episode"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, help="experiment root holding stage1/ and flow/")

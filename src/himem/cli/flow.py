@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "compute the optical-flow cache of a store (Stage I preprocessing)"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from himem.cli.common import add_config_arguments

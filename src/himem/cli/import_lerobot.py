@@ -14,8 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 
-HELP = "import a local LeRobot dataset (v3.0 / v2.1) into a himem store"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("root", help="the LeRobot dataset's local folder (holds meta/info.json)")

@@ -1,8 +1,9 @@
 """``himem`` console entry point.
 
-Each subcommand lives in its own module ``himem.cli.<name>`` exposing ``HELP`` (one line),
-``add_arguments(parser)`` and ``main(args) -> int``. Modules are imported only when their
-subcommand runs, so a missing optional dependency never breaks the others.
+Each subcommand lives in its own module ``himem.cli.<name>`` exposing ``add_arguments(parser)`` and
+``main(args) -> int``; its one-line help is written once, in ``COMMANDS`` below, which ``himem --help`` lists and
+``himem NAME --help`` shows as the description. Modules are imported only when their subcommand runs, so a missing
+optional dependency never breaks the others (and ``himem --help`` imports none of them).
 """
 
 from __future__ import annotations
@@ -15,18 +16,18 @@ import sys
 from himem.config.base import closest
 from himem.errors import HimemError
 
-# name -> (module, one-line help shown before the module is imported)
+# name -> (module, one-line help: the only copy, shown by `himem --help` and as `himem NAME --help`'s description)
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("himem.cli.collect", "record scripted-expert demonstrations into a store"),
     "flow": ("himem.cli.flow", "compute the optical-flow cache of a store (Stage I preprocessing)"),
     "train": ("himem.cli.train", "train a stage (--stage 1|2|3) from a preset plus overrides"),
     "extract-latents": ("himem.cli.extract_latents", "store Stage-I posterior means Z^l per episode"),
-    "eval": ("himem.cli.eval", "roll a policy out closed loop on the built-in suite"),
-    "quickstart": ("himem.cli.quickstart", "collect, train all stages and ablations, evaluate, report"),
+    "eval": ("himem.cli.eval", "roll a policy out closed loop on the built-in suite (seeds disjoint from collection)"),
+    "quickstart": ("himem.cli.quickstart", "collect, train all stages and ablations, evaluate, write DIR/report.md and DIR/results.json"),
     "serve": ("himem.cli.serve", "serve a policy over websockets (openpi's protocol; one session per connection)"),
     "bench": ("himem.cli.bench", "run an external benchmark end to end from its own environment (metaworld: MT10)"),
     "import-lerobot": ("himem.cli.import_lerobot", "import a local LeRobot dataset (v3.0 / v2.1) into a himem store"),
-    "store": ("himem.cli.store", "inspect or check an episode store"),
+    "store": ("himem.cli.store", "inspect (info), verify (check) or clean up (clean) an episode store"),
 }
 
 
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"himem: unknown command {name!r}{closest(name, list(cmds))}; commands: {', '.join(cmds)}", file=sys.stderr)
         return 2
     mod = importlib.import_module(cmds[name][0])
-    p = argparse.ArgumentParser(prog=f"himem {name}", description=getattr(mod, "HELP", cmds[name][1]))
+    p = argparse.ArgumentParser(prog=f"himem {name}", description=cmds[name][1])
     mod.add_arguments(p)
     rest, extra = argv[1:], []
     try:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-HELP = "collect, train all stages and ablations, evaluate, write DIR/report.md and DIR/results.json"
 CONFIG_OVERRIDES = True
 
 

@@ -6,8 +6,6 @@ import argparse
 import logging
 import os
 
-HELP = "serve a policy over websockets (openpi's protocol; one session per connection)"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True, help="checkpoint or run directory of a trained HiMem policy")

@@ -15,8 +15,6 @@ import warnings
 
 from himem.data.store import STALE_TMP_S, EpisodeStore
 
-HELP = "inspect (info), verify (check) or clean up (clean) an episode store"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("action", choices=["info", "check", "clean"],

@@ -13,7 +13,6 @@ from pathlib import Path
 from himem.cli.common import add_config_arguments, load_config
 from himem.errors import ConfigError
 
-HELP = "train a stage (--stage 1|2|3) from a preset plus overrides"
 CONFIG_OVERRIDES = True
 
 
