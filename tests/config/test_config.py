@@ -33,6 +33,19 @@ def test_overrides_are_typed_and_validated():
         from_dict(HiMemConfig, {"bogus": 1})
 
 
+def test_the_paper_preset_carries_the_bank_across_its_windows_and_the_others_do_not():
+    paper = get_preset("paper")
+    assert paper.memory.carry_across_windows and paper.data.window == 64 and paper.train3.group_by_length == 0
+    assert not any(get_preset(n).memory.carry_across_windows for n in PRESET_NAMES if n != "paper")
+    with pytest.raises(ConfigError, match=r"memory.carry_across_windows: .*data.window=0 trains on whole episodes"):
+        apply_overrides(paper, ["data.window=0"])
+    with pytest.raises(ConfigError, match=r"memory.carry_across_windows: .*train3.group_by_length=16"):
+        apply_overrides(paper, ["train3.group_by_length=16"])
+    whole = apply_overrides(paper, ["data.window=0", "memory.carry_across_windows=false"])  # the other fix: whole episodes
+    assert whole.data.window == 0 and not whole.memory.carry_across_windows
+    assert apply_overrides(paper, ["memory.enabled=false"]).memory.carry_across_windows  # --no-memory: the same batches
+
+
 # What `himem quickstart` trained before the quickstart preset existed: the cpu preset, then these overrides
 # (himem.quickstart.run.PRESET_OVERRIDES["cpu"], removed). The quickstart preset must be this config, value for value.
 QUICKSTART_OVERRIDES_BEFORE_THE_PRESET = [

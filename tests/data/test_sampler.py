@@ -1,4 +1,5 @@
-"""Window sampler: padding masks at episode ends, action-free steps masked, normalization, chunks."""
+"""Window sampler: padding masks at episode ends, action-free steps masked, normalization, chunks; consecutive windows
+played in streams (StreamBatches)."""
 
 import numpy as np
 import pytest
@@ -6,7 +7,7 @@ import torch
 
 from himem import constants as C
 from himem.data.normalize import Normalizer, load_or_compute_stats
-from himem.data.sampler import WindowDataset, chunk_targets
+from himem.data.sampler import StreamBatches, WindowDataset, chunk_targets
 from himem.data.synthetic import make_synthetic_store
 from himem.errors import DataError
 
@@ -101,3 +102,56 @@ def test_cameras_of_different_frame_sizes(tmp_path):
     assert (torch.from_numpy(frames[2:5]).movedim(-1, -3).float() / 255 - want).abs().max() <= 0.5 / 255 + 1e-6
     with pytest.raises(DataError, match="frame sizes"):
         stack_views(raw, ["front", "wrist"])
+
+
+def test_consecutive_windows_cut_each_episode_in_order(store):
+    ds = WindowDataset(store, ["front"], length=5 + 3, image_size=16, stats=None, starts="consecutive", stride=5)
+    assert [s for i, s in ds.index if i == 0] == [0, 5, 10]  # T = 12: windows at 0, 5, 10 (the last one padded)
+    wins = ds.episode_windows()
+    assert [[ds.index[k] for k in w] for w in wins][1] == [(1, 0), (1, 5), (1, 10)]
+    item = ds[wins[0][2]]
+    assert item[C.TIMESTEP][0] == 10 and int(item[C.IN_EPISODE_MASK].sum()) == 2
+    with pytest.raises(DataError, match="stride"):
+        WindowDataset(store, ["front"], length=8, image_size=16, stats=None, starts="consecutive", stride=0)
+
+
+def _streams(windows, bs, seed=0, n=None, **kw):
+    sb = StreamBatches(windows, bs, seed=seed, **kw)
+    it = iter(sb)
+    return [next(it) for _ in range(n or sb.batches_per_epoch())], sb
+
+
+def test_stream_batches_play_each_episode_window_by_window_in_every_row():
+    lengths = [3, 1, 2, 5, 2, 2, 1, 4]  # windows per episode
+    starts = np.cumsum([0] + lengths)
+    windows = [list(range(a, a + n)) for a, n in zip(starts, lengths)]
+    episode_of = {k: e for e, w in enumerate(windows) for k in w}
+    batches, sb = _streams(windows, 3)
+    assert sb.batches_per_epoch() == 7  # 20 windows in 3 rows: the longest row plays 7
+    played = []
+    for r in range(3):
+        row = [b[r] for b in batches]
+        # a row holds whole episodes in step order: each window follows the previous one, or starts an episode
+        for prev, k in zip([None] + row[:-1], row):
+            assert k == windows[episode_of[k]][0] or prev == k - 1 and episode_of[prev] == episode_of[k]
+        played += row
+    assert set(played) == set(range(20))  # every episode is played whole once per epoch (plus cut replays)
+    # deterministic, and (epoch, offset) is the whole position: a resumed sampler goes on with the same batches
+    again, _ = _streams(windows, 3, n=10)
+    resumed, _ = _streams(windows, 3, n=3, epoch=1, offset=0)
+    assert again[:7] == batches and again[7:] == resumed
+    other, _ = _streams(windows, 3, seed=1)
+    assert other != batches  # another seed, another deal
+
+
+def test_stream_batches_shard_episodes_across_ranks_with_equal_epochs():
+    windows = [[2 * e, 2 * e + 1] for e in range(5)] + [list(range(10, 16))]  # one long episode
+    b0, s0 = _streams(windows, 2, rank=0, world=2)
+    b1, s1 = _streams(windows, 2, rank=1, world=2)
+    assert s0.batches_per_epoch() == s1.batches_per_epoch()  # DDP: every rank runs as many batches
+    first = {w[0]: e for e, w in enumerate(windows)}
+
+    def started(bs):  # the episodes a rank starts (its deal, replays included)
+        return {first[k] for b in bs for k in b if k in first}
+
+    assert started(b0) | started(b1) == set(range(6)) and not started(b0) & started(b1)

@@ -201,3 +201,115 @@ def test_with_the_stage2_modules_parallel_equals_sequential_and_is_causal(obs_to
     assert torch.isfinite(loss) and m.encoder.vision is not None
     if spatial_read:  # c^m reaches the memory-conditioned spatial queries, and the loss reaches them
         assert m.spatial_read.query.query.weight.grad.abs().sum() > 0
+
+
+# ---- memory.carry_across_windows: the bank carried across an episode's consecutive windows ----------------------------
+def windows_of(batch: dict, W: int, K: int) -> list[dict]:
+    """The consecutive windows (steps 0, W, 2W, ...) of whole-episode batch rows, as WindowDataset(starts="consecutive")
+    cuts them: W decision steps plus K - 1 target steps each, padded past the episode's end."""
+    L = batch[C.IN_EPISODE_MASK].shape[1]
+    out = []
+    for a in range(0, L - K + 1, W):
+        win = {}
+        for k, v in batch.items():
+            if torch.is_tensor(v) and v.ndim >= 2 and v.shape[1] == L:
+                v = v[:, a : a + W + K - 1]
+                if v.shape[1] < W + K - 1:  # the last window: pad with masked (False / zero) steps
+                    pad = torch.zeros(v.shape[0], W + K - 1 - v.shape[1], *v.shape[2:], dtype=v.dtype)
+                    v = torch.cat([v, pad], 1)
+            win[k] = v
+        win[C.TIMESTEP] = torch.arange(a, a + W + K - 1).repeat(batch[C.IN_EPISODE_MASK].shape[0], 1)
+        out.append(win)
+    return out
+
+
+@pytest.mark.parametrize("teacher", [True, False])
+def test_windows_with_the_carried_bank_equal_the_whole_episode_step_by_step(teacher):
+    """Training windows that carry the bank give what the deployed step-by-step pass gives over the whole episode."""
+    cfg = tiny_cfg(max_tokens=3, fixed_point_iters=40)
+    m = visible_memory(make_model(cfg, seed=1))
+    m.memory.write_gate[-1].bias.data.fill_(0.3)
+    m.eval()
+    K, W = cfg.data.chunk, 8
+    b = make_batch(cfg, B=2, L=3 * W + K - 1, valid=[3 * W + K - 1, 2 * W + 3], boundary_every=2)
+    with torch.no_grad():
+        seq, tg = m.run_sequential(b, teacher=teacher)
+        state, parts = m.init_state(2), []
+        for win in windows_of(b, W, K):
+            p, _, stats = m.run_parallel(win, teacher=teacher, init=state)
+            assert stats.get("mem/unconverged", torch.tensor(0.0)).item() == 0.0
+            parts.append(p)
+            state = p.bank
+    cat = {f: torch.cat([getattr(p, f) for p in parts], 1)[:, : tg["W"]] for f in ("x_tilde", "write_logit", "written", "bank_size")}
+    acts = torch.cat([p.act.actions for p in parts], 1)[:, : tg["W"]]
+    step = tg["step"]
+    torch.testing.assert_close(acts[step], seq.act.actions[step], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(cat["x_tilde"][step], seq.x_tilde[step], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(cat["write_logit"][step], seq.write_logit[step], atol=1e-5, rtol=1e-4)
+    assert torch.equal(cat["written"], seq.written) and torch.equal(cat["bank_size"][step], seq.bank_size[step])
+    assert int(seq.bank_size.max()) == 3 and int(seq.bank.evicted.max()) > 0  # compressed, across windows
+    torch.testing.assert_close(state.tokens, seq.bank.tokens, atol=1e-5, rtol=1e-4)
+    assert torch.equal(state.count, seq.bank.count) and torch.equal(state.evicted, seq.bank.evicted)
+
+
+@pytest.mark.parametrize("teacher", [True, False])
+def test_causality_with_the_carried_bank(teacher):
+    """Frames after t0 (in the second window) never change the actions at or before t0, in either window."""
+    cfg = tiny_cfg(max_tokens=3)
+    m = visible_memory(make_model(cfg, seed=3)).eval()
+    m.memory.write_gate[-1].bias.data.fill_(0.3)
+    K, W, t0 = cfg.data.chunk, 8, 11
+    b = make_batch(cfg, L=2 * W + K - 1)
+    b2 = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in b.items()}
+    b2[C.OBS_IMAGES][:, t0 + 1 :] = torch.rand_like(b2[C.OBS_IMAGES][:, t0 + 1 :])
+    b2[C.OBS_PROPRIO][:, t0 + 1 :] += 5.0
+
+    def actions(batch):
+        state, acts = m.init_state(2), []
+        for win in windows_of(batch, W, K):
+            p, _, _ = m.run_parallel(win, teacher=teacher, init=state)
+            acts.append(p.act.actions)
+            state = p.bank
+        return torch.cat(acts, 1)
+
+    with torch.no_grad():
+        a1, a2 = actions(b), actions(b2)
+    torch.testing.assert_close(a1[:, : t0 + 1], a2[:, : t0 + 1], atol=1e-6, rtol=0)
+    assert not torch.allclose(a1[:, t0 + 1 :], a2[:, t0 + 1 :])
+
+
+def test_training_forward_carries_the_bank_per_row_and_refuses_a_broken_stream():
+    cfg = tiny_cfg(max_tokens=4, carry_across_windows=True, teacher_warmup_steps=100)
+    m = make_model(cfg)
+    assert m.carry is not None and make_model(tiny_cfg()).carry is None  # off by default: empty bank per window
+    K, W = cfg.data.chunk, 8
+    b = make_batch(cfg, B=2, L=3 * W + K - 1, boundary_every=2)
+    w0, w1, w2 = windows_of(b, W, K)
+    m.train()
+    m(w0)
+    assert m.carry.state.count.tolist() == [4, 4] and m.carry.next_start.tolist() == [W, W]  # 4 of 4 writes, 8 steps
+    _, met1 = m(w1)
+    assert met1["mem/bank_size"].item() == 4.0  # the second window reads the full bank from its first step
+    # row 1 starts a new episode (step 0), row 0 goes on: row 1 is emptied, row 0 keeps its bank
+    mixed = {k: (v.clone() if torch.is_tensor(v) else list(v) if isinstance(v, list) else v) for k, v in w2.items()}
+    for k, v in w0.items():
+        if torch.is_tensor(v) and v.ndim >= 1 and v.shape[0] == 2:
+            mixed[k][1] = v[1]
+    mixed[C.EPISODE_INDEX] = torch.tensor([0, 7])
+    init = m.carry.start(mixed, m.memory)
+    assert init.count.tolist() == [4, 0]
+    # a row that neither goes on nor starts an episode: the batches are not streams
+    with pytest.raises(DataError, match="carry_across_windows"):
+        m(w2 | {C.EPISODE_INDEX: torch.tensor([0, 5])})
+    # evaluation passes (model.eval()) start every window empty and leave the carried banks alone
+    m.eval()
+    before = m.carry.state_dict()
+    with torch.no_grad():
+        _, met_eval = m(w1)
+    assert met_eval["mem/bank_size"].item() < 4.0 and all(torch.equal(v, m.carry.state_dict()[k]) for k, v in before.items())
+    # the carried banks round-trip through carry_state / load_carry_state (the Trainer's checkpoints)
+    m2 = make_model(cfg)
+    m2.load_carry_state(m.carry_state())
+    assert all(torch.equal(v, m2.carry_state()[k]) for k, v in m.carry_state().items())
+    m2.load_carry_state({})
+    assert m2.carry_state() == {}

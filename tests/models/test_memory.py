@@ -63,6 +63,38 @@ def test_parallel_equals_sequential_with_compression(n_max):
     assert int(sizes.max()) <= n_max
 
 
+@pytest.mark.parametrize("n_max", [1, 3, 64])
+def test_windows_read_from_the_carried_bank_as_the_whole_sequence_does(n_max):
+    """memory.carry_across_windows: three windows, each starting from the bank the previous one ended with (state_after),
+    read what one pass over the whole sequence reads, and end with the bank the step-by-step writes leave."""
+    m = make(n_max, seed=n_max)
+    B, T, W = 3, 30, 10
+    x, g = torch.randn(B, T, D), torch.randn(B, T, DM)
+    w = torch.rand(B, T, generator=torch.Generator().manual_seed(2)) < 0.5
+    w[2, :W] = False  # one row writes nothing in its first window
+    steps = torch.arange(T).expand(B, T)
+    whole = m.read_parallel(x, g, w)
+    _, seq_state, _ = run_sequential(m, x, g, w)
+    state, reads = m.init_state(B), []
+    for a in range(0, T, W):
+        reads.append(m.read_parallel(x[:, a : a + W], g[:, a : a + W], w[:, a : a + W], init=state))
+        state = m.state_after(g[:, a : a + W], w[:, a : a + W], steps[:, a : a + W], init=state)
+    for k in ("c_m", "alpha_r", "x_tilde"):
+        torch.testing.assert_close(torch.cat([r.__dict__[k] for r in reads], 1), whole.__dict__[k], atol=1e-5, rtol=1e-5)
+    assert torch.equal(torch.cat([r.bank_size for r in reads], 1), whole.bank_size)
+    torch.testing.assert_close(state.tokens, seq_state.tokens, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(state.evicted_sum, seq_state.evicted_sum, atol=1e-5, rtol=1e-5)
+    for k in ("count", "evicted", "slot_steps"):
+        assert torch.equal(getattr(state, k), getattr(seq_state, k)), k
+    assert state.step == seq_state.step == T
+    if n_max < 64:
+        assert int(state.evicted.min()) > 0  # the summary slot was carried (and folded into) across windows
+    # a row whose episode ends starts its next window empty: keep_rows empties it, the others keep their banks
+    kept = state.keep_rows(torch.tensor([True, False, True]))
+    assert int(kept.count[1]) == 0 and int(kept.evicted[1]) == 0 and torch.equal(kept.tokens[1], torch.zeros_like(kept.tokens[1]))
+    assert torch.equal(kept.tokens[0], state.tokens[0]) and torch.equal(kept.count[2], state.count[2])
+
+
 def test_bank_grows_only_on_writes_and_compresses_to_summary():
     m = make(n_max=3)
     T = 10

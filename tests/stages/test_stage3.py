@@ -1,6 +1,7 @@
 """Stage III entry point: trains for 2 steps, resumes, writes a loadable policy, inits from Stage II by name."""
 
 import dataclasses
+import itertools
 import os
 import sys
 from pathlib import Path
@@ -76,6 +77,55 @@ def test_whole_episode_windows(tmp_path):
     assert len(ds) == 3 and ds.L == 20 + cfg.data.chunk - 1
     item = ds[0]
     assert item[C.OBS_IMAGES].shape[0] == ds.L and item[f"{C.LATENT_L}_mask"].sum() == 19
+    # the bank starts empty at every window (no carried state): the Trainer's own shuffled batches, windows from any step
+    assert stage3.window_starts(cfg) == "episode" and stage3.batch_order(cfg, ds) is None
+    assert stage3.window_starts(get_preset("cpu")) == "all" and stage3.window_starts(get_preset("paper")) == "consecutive"
+
+
+def test_carried_windows_train_in_streams_and_resume_exactly(tmp_path, monkeypatch):
+    """memory.carry_across_windows: each episode is cut into windows 0, 8, 16, each batch row plays one episode's windows
+    in order and starts each from the bank its previous window ended with; the checkpoints keep the carried banks, so a
+    run stopped and resumed trains exactly as one that never stopped (it could not go on at all without them)."""
+    from himem.models.himem_wam import HiMemWAM
+    from himem.train.checkpoint import latest_checkpoint, load_safetensors
+
+    cfg, sources = setup(tmp_path, window=8)
+    cfg.memory = dataclasses.replace(cfg.memory, carry_across_windows=True, max_tokens=8, teacher_warmup_steps=3)
+    cfg.train3 = dataclasses.replace(cfg.train3, steps=5, save_every=5)
+    seen = []
+    forward = HiMemWAM.forward
+
+    def spy(self, batch):
+        st = getattr(self.carry, "state", None)
+        before = None if st is None else st.count.tolist()
+        seen.append((batch[C.EPISODE_INDEX].tolist(), batch[C.TIMESTEP][:, 0].tolist(), before))
+        return forward(self, batch)
+
+    monkeypatch.setattr(HiMemWAM, "forward", spy)
+    a = stage3.train(cfg, tmp_path / "a", progress=False, sources=sources, submodules_fn=standin_submodules)
+    assert all(s in (0, 8, 16) for _, starts, _ in seen for s in starts)
+    for (ep0, s0, _), (ep1, s1, counts) in itertools.pairwise(seen):
+        for r in range(2):  # a row goes on with its episode's next window (and its bank), or starts one at step 0
+            assert (ep1[r] == ep0[r] and s1[r] == s0[r] + 8) or s1[r] == 0
+            if s1[r] > 0 and s0[r] == 0 and len(seen) <= 3:
+                assert counts[r] > 0  # the bank its first window wrote (teacher-forced: a boundary every 5 steps)
+    seen_a = list(seen)
+    carry = load_safetensors(a / "carry.safetensors")
+    assert carry["rank0.tokens"].shape == (2, 8, cfg.memory.token_dim) and set(carry["rank0.next_start"].tolist()) <= {8, 16, 24}
+    stop = 2
+    assert any(s > 0 for s in seen[stop][1])  # the step after the stop goes on with an episode: it needs the carried bank
+    seen.clear()
+    stage3.train(cfg, tmp_path / "b", progress=False, stop_at=stop, sources=sources, submodules_fn=standin_submodules)
+    b = stage3.train(cfg, tmp_path / "b", resume=True, progress=False, sources=sources, submodules_fn=standin_submodules)
+    assert seen[stop][2] is not None and seen[stop][2] == seen_a[stop][2]  # the resumed run starts from the saved banks
+    assert latest_checkpoint(tmp_path / "b" / "stage3") == b
+    wa, wb = load_safetensors(a / "model.safetensors"), load_safetensors(b / "model.safetensors")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # the --no-memory ablation trains on the same streams, with nothing to carry
+    cfg.memory = dataclasses.replace(cfg.memory, enabled=False)
+    cfg.train3 = dataclasses.replace(cfg.train3, steps=2, save_every=2)
+    ck = stage3.train(cfg, tmp_path / "a", progress=False, sources=sources, submodules_fn=standin_submodules)
+    assert ck.parent.parent.name == "stage3_no_memory" and not (ck / "carry.safetensors").exists()
 
 
 def test_init_from_stage2_by_submodule_name(tmp_path):

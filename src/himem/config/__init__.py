@@ -42,6 +42,7 @@ __all__ = [
     "apply_overrides",
     "budget_steps",
     "check",
+    "check_carry",
     "from_dict",
     "get_preset",
     "scaled_budget",
@@ -65,6 +66,19 @@ class HiMemConfig:
 
     def __post_init__(self):
         check(self.seed >= 0, "seed", f"expected >= 0, got {self.seed}")
+        check_carry(self)
+
+
+def check_carry(cfg: HiMemConfig) -> None:
+    """memory.carry_across_windows needs windows to carry the bank across, and batches that come in streams."""
+    if not cfg.memory.carry_across_windows:
+        return
+    check(cfg.data.window > 0, "memory.carry_across_windows",
+          "carries the bank across an episode's data.window-step windows, but data.window=0 trains on whole episodes; "
+          "set data.window > 0, or memory.carry_across_windows=false")
+    check(cfg.train3.group_by_length == 0, "memory.carry_across_windows",
+          f"plays each episode's windows in order, so its batches cannot be grouped by length (train3.group_by_length="
+          f"{cfg.train3.group_by_length}); set train3.group_by_length=0, or memory.carry_across_windows=false")
 
 
 def _tiny() -> HiMemConfig:
@@ -121,7 +135,9 @@ def _paper() -> HiMemConfig:
         flow=_flow.PRESETS["paper"], tokenizer=_tok.PRESETS["paper"], skills=_skills.PRESETS["paper"], policy=_policy.PRESETS["paper"], memory=_memory.PRESETS["paper"],
         train1=TrainConfig(steps=100_000, batch_size=64, lr=1e-4, warmup_steps=2000, save_every=5000),
         train2=TrainConfig(steps=100_000, batch_size=32, lr=5e-5, warmup_steps=2000, save_every=5000),
-        train3=TrainConfig(steps=50_000, batch_size=8, lr=2e-5, warmup_steps=1000, save_every=5000, group_by_length=16),
+        # Stage III: 64-step windows of each episode in order, the bank carried across them (memory.carry_across_windows);
+        # such batches are not grouped by length
+        train3=TrainConfig(steps=50_000, batch_size=8, lr=2e-5, warmup_steps=1000, save_every=5000),
     )
 
 

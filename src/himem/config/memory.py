@@ -26,6 +26,11 @@ class MemoryConfig:
     fixed_point_iters: int = 16  # after warmup: max no-grad Jacobi passes that resolve the write flags/tokens
     fixed_point_tol: float = 1e-6  # stop the passes when no write flag changed and max |delta gamma| <= tol
     grad_unroll: int = 2  # after warmup: passes run with grad on top of the fixed point (>= 2 lets Gamma_psi learn)
+    carry_across_windows: bool = False  # Stage III on data.window-step windows: each batch row plays one episode's
+    #                                     windows in order and carries the bank from one window to the next (detached:
+    #                                     truncated backprop), so training sees the bank deployment builds over the whole
+    #                                     episode. False = an empty bank at every window start (windows then start at
+    #                                     any step). Needs data.window > 0 (0 = whole episodes, nothing to carry)
     spatial_read: int = 0  # Q memory-conditioned queries over the current frame's spatial map (policy.spatial_stage); their
     #                        readout joins x~ under the read gate: x~ = x + alpha^r (W_m c^m + S(map, c^m)). 0 = off (the
     #                        paper's read). Lets a remembered cue be matched against what is visible (models/memory.py)
@@ -123,6 +128,7 @@ PRESETS = {
     "cpu": MemoryConfig(token_dim=64, max_tokens=16, heads=2, attn_dim=64, gate_hidden=64, teacher_warmup_steps=500,
                         fixed_point_iters=4, decoder_hidden=128, decoder_layers=2, chunk_discount=0.2, subgoal_events=2,
                         freeze_conv_stages=2),
+    # paper: 64-step windows (a 4B planner cannot take whole episodes), the bank carried across an episode's windows
     "paper": MemoryConfig(token_dim=256, max_tokens=16, heads=8, attn_dim=256, gate_hidden=256, teacher_warmup_steps=5000,
-                          decoder_hidden=512, decoder_layers=2),
+                          decoder_hidden=512, decoder_layers=2, carry_across_windows=True),
 }

@@ -1,6 +1,7 @@
 """Window sampler: fixed-length windows of L steps, padded and masked at episode ends.
 
-One item per (episode, start step s) with s in [0, T-1]. Steps past the end of the episode are
+One item per (episode, start step s): s in [0, T-1] ("all"), s = 0 ("episode"), or s = 0, W, 2W, ... < T
+("consecutive", the windows an episode is cut into; ``StreamBatches`` plays them in order). Steps past the end of the episode are
 padding: ``IN_EPISODE_MASK`` is False there, the arrays repeat the last valid row (images, proprio) or
 are zero (actions, sources), and ``ACTIONS_MASK`` is False (so padding and action-free steps never
 reach an action loss). Per-step sources (flow, latents, skill labels) may have fewer rows than
@@ -52,8 +53,11 @@ class WindowDataset(Dataset):
         in_memory: bool = True,
         starts: str = "all",
         load_images: bool = True,
+        stride: int = 0,
     ):
-        """``starts``: "all" = every step s in [0, T-1]; "episode" = s = 0 only (whole-episode windows)."""
+        """``starts``: "all" = every step s in [0, T-1]; "episode" = s = 0 only (whole-episode windows); "consecutive" =
+        s = 0, stride, 2 stride, ... < T (an episode cut into windows of ``stride`` decision steps, each of length L =
+        stride + K - 1 so the last chunk's targets reach the next window's first steps)."""
         if length < 1:
             raise DataError(f"WindowDataset: length must be >= 1, got {length}")
         self.store, self.cameras, self.L, self.S = store, list(cameras), int(length), int(image_size)
@@ -70,13 +74,26 @@ class WindowDataset(Dataset):
         if not self.episodes:
             raise DataError(f"store {store.root}: no episodes to sample from; collect some first")
         self.lengths = {i: store.info(i).length for i in self.episodes}
-        if starts not in ("all", "episode"):
-            raise DataError(f"WindowDataset: starts must be 'all' or 'episode', got {starts!r}")
-        self.index = [(i, s) for i in self.episodes for s in (range(self.lengths[i]) if starts == "all" else [0])]
+        if starts not in ("all", "episode", "consecutive"):
+            raise DataError(f"WindowDataset: starts must be 'all', 'episode' or 'consecutive', got {starts!r}")
+        if starts == "consecutive" and not 1 <= stride <= self.L:
+            raise DataError(f"WindowDataset: starts='consecutive' needs 1 <= stride <= length={self.L}, got stride={stride}")
+        self.index = [(i, s) for i in self.episodes for s in self._starts(self.lengths[i], starts, stride)]
         self._mem: dict[int, Any] = {}
         if in_memory:
             for i in self.episodes:
                 self._mem[i] = self._load(i, 0, self.lengths[i])
+
+    @staticmethod
+    def _starts(T: int, starts: str, stride: int) -> range:
+        return range(T) if starts == "all" else range(1) if starts == "episode" else range(0, T, stride)
+
+    def episode_windows(self) -> list[list[int]]:
+        """Per episode (in ``episodes`` order), the item indices of its windows, in step order."""
+        by_episode: dict[int, list[int]] = {i: [] for i in self.episodes}
+        for k, (i, _) in enumerate(self.index):
+            by_episode[i].append(k)
+        return [by_episode[i] for i in self.episodes]
 
     def frames(self, i: int) -> np.ndarray:
         """All frames of episode ``i``: (T, V, H, W, 3) uint8 in ``cameras`` order, from RAM when ``in_memory``."""
@@ -132,6 +149,77 @@ class WindowDataset(Dataset):
             item[key] = torch.from_numpy(_pad_rows(rows.astype(np.float32), self.L, "zero"))
             item[f"{key}_mask"] = torch.from_numpy(m)
         return item
+
+
+class StreamBatches:
+    """Endless seeded batches of item indices in which every batch row is a stream: row r of a batch holds the window
+    that follows row r's window of the previous batch in the same episode, or, once that episode is done, the first
+    window of the next episode (``memory.carry_across_windows`` carries the bank along a row; ``HiMemWAM``).
+
+    Epoch e deals this rank's share of a permutation of the episodes, seeded by (seed, e), to the B rows: a row that
+    finishes an episode takes the next one from the deal. Every row starts afresh at the epoch start, so (epoch, offset)
+    is the whole position (saved in checkpoints, as ``ResumableBatches``'). The epoch lasts until every dealt
+    episode is played to its end (and equally long on every rank, for DDP): a row with nothing left to take meanwhile
+    replays episodes from the beginning of its rank's deal, in order, and what it has not finished when the epoch
+    ends is cut. Every episode is played whole once per epoch; the replays are extra.
+
+    ``windows``: per episode, the item indices of its windows in step order (``WindowDataset.episode_windows``).
+    """
+
+    def __init__(self, windows: Sequence[Sequence[int]], batch_size: int, seed: int, rank: int = 0, world: int = 1,
+                 epoch: int = 0, offset: int = 0):
+        self.windows = [list(w) for w in windows if len(w)]
+        if not self.windows:
+            raise DataError("StreamBatches: no episode has a window")
+        if batch_size < 1 or world < 1 or not 0 <= rank < world:
+            raise DataError(f"StreamBatches: bad batch_size={batch_size}, rank={rank} or world={world}")
+        self.bs, self.seed, self.rank, self.world = int(batch_size), int(seed), int(rank), int(world)
+        self.epoch, self.offset = epoch, offset
+
+    def _deal(self, epoch: int) -> list[list[int]]:
+        """Each rank's share of epoch ``epoch``'s episode permutation (the same on every rank)."""
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+        perm = torch.randperm(len(self.windows), generator=g).tolist()
+        if len(perm) < self.world:  # fewer episodes than ranks: every rank plays them all
+            return [perm for _ in range(self.world)]
+        return [perm[r :: self.world] for r in range(self.world)]
+
+    def _rows(self, deal: list[int], n_batches: int | None) -> tuple[list[list[int]], int]:
+        """The B rows' streams of item indices for one rank's deal, and how many batches they need to play every dealt
+        episode whole. With ``n_batches`` the streams are that long: replays of the deal fill them, then they are cut."""
+        B = min(self.bs, len(deal))
+        rows: list[list[int]] = [[] for _ in range(B)]
+
+        def free_row() -> list[int]:  # the row that finishes its episodes first (the lowest on a tie)
+            return rows[min(range(B), key=lambda j: (len(rows[j]), j))]
+
+        for ep in deal:
+            free_row().extend(self.windows[ep])
+        need = max(len(r) for r in rows)
+        n = need if n_batches is None else n_batches
+        k = 0
+        while min(len(r) for r in rows) < n:  # replays, in deal order
+            free_row().extend(self.windows[deal[k % len(deal)]])
+            k += 1
+        return [r[:n] for r in rows], need
+
+    def _epoch_batches(self, epoch: int) -> list[list[int]]:
+        deals = self._deal(epoch)
+        n = max(self._rows(d, None)[1] for d in deals)  # the longest rank's epoch: every rank runs as many batches
+        rows, _ = self._rows(deals[self.rank], n)
+        return [[row[b] for row in rows] for b in range(n)]
+
+    def batches_per_epoch(self) -> int:
+        return len(self._epoch_batches(self.epoch))
+
+    def __iter__(self):
+        while True:
+            batches = self._epoch_batches(self.epoch)
+            while self.offset < len(batches):
+                b = batches[self.offset]
+                self.offset += 1
+                yield b
+            self.epoch, self.offset = self.epoch + 1, 0
 
 
 def stack_views(ep, cameras, image_size: int | None = None) -> np.ndarray:

@@ -10,7 +10,15 @@ Per step t (Appendix A.7):
     alpha^w_t      = sigma(G_w(x~_t, z^h_t, b_t)); write gamma_t to M_{t+1} if alpha^w_t > eta
 
 ``forward(batch)`` runs this over a window of W = L - K + 1 decision steps *in parallel*, with the memory
-carried across the window (the bank starts empty at the window start; windows are long, cfg.data.window).
+carried across the window. Where the bank starts:
+
+* by default empty at every window start (whole episodes, ``data.window = 0``, or windows that may start anywhere);
+* with ``memory.carry_across_windows`` (training only), from the bank the row's previous window of the same episode
+  ended with (``WindowCarry``): the Stage III stream batches (``himem.data.sampler.StreamBatches``) give row r of
+  every batch the next window of row r's episode, so over an episode the bank is the one deployment builds. The carried
+  bank is detached (truncated backprop through the carried state, as Transformer-XL's memory): a window's losses train
+  how it reads the tokens written in earlier windows, not how those were written. A row whose window starts at step 0
+  starts empty.
 
 * **Teacher-forced warmup** (the first ``memory.teacher_warmup_steps`` optimizer steps, Eq. app_teacher_memory):
   writes happen at b_bar_t = 1 with gamma^teach_t = Gamma(x_t, zbar^h_t, Pool(Z^l_{t:t+K-1})). Nothing written
@@ -35,6 +43,7 @@ The warmup step counter comes from the Trainer's ``on_step(step)`` hook (optimiz
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
@@ -89,6 +98,7 @@ class PassOutput:
     gamma: Tensor  # (B, W, D_m) candidate tokens gamma_t = Gamma(x~, z^h, Pool(Z^l_hat))
     written: Tensor  # (B, W) bool: the write decision that built the bank read by the *next* steps
     bank_size: Tensor  # (B, W) long: |M_t|
+    bank: MemoryState | None = None  # the bank after the last step, M_W (detached), from a pass given an initial bank
 
 
 def default_submodules(cfg, spec: ModelSpec) -> dict[str, nn.Module]:
@@ -151,6 +161,8 @@ class HiMemWAM(nn.Module):
                                   f"ConvEncoder, but {type(self.encoder).__name__} has none (encoder.vision); set it to 0")
             vision.freeze_stages(cfg.memory.freeze_conv_stages, "memory.freeze_conv_stages")
         self._step = 0  # optimizer step (Trainer.on_step); < teacher_warmup_steps = teacher-forced memory
+        # the bank each batch row carries into its next window (memory.carry_across_windows; None = empty per window)
+        self.carry = WindowCarry() if cfg.memory.enabled and cfg.memory.carry_across_windows else None
 
     # ---- training-step hook -----------------------------------------------------------------------------------
     def on_step(self, step: int) -> None:
@@ -165,6 +177,14 @@ class HiMemWAM(nn.Module):
     @property
     def teacher_forcing(self) -> bool:
         return self._step < self.mcfg.teacher_warmup_steps
+
+    # ---- the bank carried across training windows (memory.carry_across_windows; the Trainer checkpoints it) ------
+    def carry_state(self) -> dict[str, Tensor]:
+        return {} if self.carry is None else self.carry.state_dict()
+
+    def load_carry_state(self, tensors: dict[str, Tensor]) -> None:
+        if self.carry is not None:
+            self.carry.load_state_dict(tensors, device=self.model_spec.device)
 
     # ---- pieces ------------------------------------------------------------------------------------------------
     def _heads(self, x: Tensor, x_tilde: Tensor, c_m: Tensor, alpha_r: Tensor, obs: dict | None,
@@ -190,9 +210,11 @@ class HiMemWAM(nn.Module):
         return PassOutput(x=x, x_tilde=x_tilde, c_m=c_m, alpha_r=alpha_r, z_h=z_h, b_logit=b_logit, z_l=z_l, act=act,
                           write_logit=write_logit, gamma=gamma, written=written, bank_size=bank_size)
 
-    def _pass(self, x: Tensor, obs: dict | None, bank_gamma: Tensor, bank_written: Tensor, actions: bool = True) -> PassOutput:
-        """Parallel pass: the bank at t = bank_gamma at the steps tau < t with bank_written (compressed past N_max)."""
-        r = self.memory.read_parallel(x, bank_gamma, bank_written)
+    def _pass(self, x: Tensor, obs: dict | None, bank_gamma: Tensor, bank_written: Tensor, actions: bool = True,
+              init: MemoryState | None = None) -> PassOutput:
+        """Parallel pass: the bank at t = ``init`` (None: empty) plus bank_gamma at the steps tau < t with bank_written
+        (compressed past N_max)."""
+        r = self.memory.read_parallel(x, bank_gamma, bank_written, init)
         out = self._heads(x, r.x_tilde, r.c_m, r.alpha_r, obs, r.bank_size, actions=actions)
         return out
 
@@ -233,6 +255,7 @@ class HiMemWAM(nn.Module):
                     if k in batch}
             | {C.OBS_INSTRUCTION: batch[C.OBS_INSTRUCTION]},
             "step": step,
+            "timestep": batch[C.TIMESTEP][:, :W] if C.TIMESTEP in batch else torch.arange(W, device=step.device).expand_as(step),
             "act": act, "act_mask": act_mask,
             "zl": zl_chunk, "zl_mask": zl_mask,
             "zh": _require(batch, C.LATENT_H, "unfolded skill targets")[:, :W],
@@ -286,18 +309,26 @@ class HiMemWAM(nn.Module):
         return self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask, **kw)  # (B, T, D)
 
     # ---- parallel training pass ---------------------------------------------------------------------------------
-    def run_parallel(self, batch: dict, teacher: bool | None = None) -> tuple[PassOutput, dict, dict[str, Tensor]]:
+    def run_parallel(self, batch: dict, teacher: bool | None = None,
+                     init: MemoryState | None = None) -> tuple[PassOutput, dict, dict[str, Tensor]]:
+        """All W decision steps of a window batch at once: (PassOutput (B, W, ...), targets, stats).
+
+        ``init``: the bank at the window start, per row (``WindowCarry``); None = empty. With it the output's ``bank`` is
+        the bank after the window's last step (detached), the start of the row's next window.
+        """
         tg = self._targets(batch)
         teacher = self.teacher_forcing if teacher is None else teacher
         x = self.encode(tg["obs"], mask=tg["step"])  # (B, W, D); padded steps skip the conv encoder
         stats: dict[str, Tensor] = {}
         if self.memory is None:
             return self._no_memory_pass(x, tg["obs"]), tg, stats
-        t_written = (tg["b"] > 0.5) & tg["b_mask"]  # writes at b_bar_t = 1 (Eq. app_teacher_memory)
-        t_gamma = self.teacher_tokens(x, tg["zh"], tg["zl"], tg["zl_mask"])
+        t_written = (tg["b"] > 0.5) & tg["b_mask"]  # (B, W) writes at b_bar_t = 1 (Eq. app_teacher_memory)
+        t_gamma = self.teacher_tokens(x, tg["zh"], tg["zl"], tg["zl_mask"])  # (B, W, D_m)
         if teacher:
-            out = self._pass(x, tg["obs"], t_gamma, t_written)
+            out = self._pass(x, tg["obs"], t_gamma, t_written, init=init)
             out.written = t_written
+            if init is not None:
+                out.bank = self.memory.state_after(t_gamma, t_written, tg["timestep"], init)
             return out, tg, stats
         # after warmup: Jacobi fixed point of (flags, tokens), then grad_unroll passes with grad
         gamma, written = t_gamma.detach(), t_written
@@ -305,7 +336,7 @@ class HiMemWAM(nn.Module):
         with torch.no_grad():
             xd = x.detach()
             for iters in range(1, self.mcfg.fixed_point_iters + 1):
-                o = self._pass(xd, tg["obs"], gamma, written, actions=False)  # flags and tokens only
+                o = self._pass(xd, tg["obs"], gamma, written, actions=False, init=init)  # flags and tokens only
                 new_written = o.written & tg["step"]
                 flips = int((new_written != written).sum())
                 residual = float((o.gamma - gamma).abs().max()) if gamma.numel() else 0.0
@@ -315,9 +346,11 @@ class HiMemWAM(nn.Module):
                     break
         out = None
         for _ in range(self.mcfg.grad_unroll):
-            out = self._pass(x, tg["obs"], gamma, written)
+            out = self._pass(x, tg["obs"], gamma, written, init=init)
             out.written = out.written & tg["step"]
             gamma, written = out.gamma, out.written
+        if init is not None:  # the flags and tokens of the last pass build the bank the next window starts from
+            out.bank = self.memory.state_after(gamma, written, tg["timestep"], init)
         stats["mem/fixed_point_iters"] = torch.tensor(float(iters))
         stats["mem/unconverged"] = torch.tensor(0.0 if converged or self.mcfg.fixed_point_iters == 0 else 1.0)
         stats["mem/fixed_point_residual"] = torch.tensor(residual if self.mcfg.fixed_point_iters else 0.0)
@@ -352,7 +385,13 @@ class HiMemWAM(nn.Module):
         return loss, metrics
 
     def forward(self, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
-        out, tg, stats = self.run_parallel(batch)
+        """L_ft of a window batch. With ``memory.carry_across_windows`` (training) each row starts from the bank its
+        previous window ended with, and leaves this window's final bank for its next one."""
+        carry = self.carry if self.training else None
+        init = None if carry is None else carry.start(batch, self.memory)  # (B, N_max, D_m) bank per row, or None
+        out, tg, stats = self.run_parallel(batch, init=init)
+        if carry is not None:
+            carry.end(batch, out.bank, tg["W"])
         loss, metrics = self.loss(out, tg)
         metrics.update(stats)
         metrics["mem/teacher"] = torch.tensor(float(self.teacher_forcing and self.memory is not None))
@@ -388,16 +427,21 @@ class HiMemWAM(nn.Module):
         self.memory.write_step(state, gamma, write, alpha_r=r.alpha_r, alpha_w=torch.sigmoid(out.write_logit[:, 0]))
         return out
 
-    def run_sequential(self, batch: dict, teacher: bool | None = None, batched_encoder: bool = False) -> tuple[PassOutput, dict]:
+    def run_sequential(self, batch: dict, teacher: bool | None = None, batched_encoder: bool = False,
+                       init: MemoryState | None = None) -> tuple[PassOutput, dict]:
         """The step-by-step reference of run_parallel on the same window (a Python loop over time).
 
         ``batched_encoder``: encode all steps in one call first (x_t does not depend on memory), loop only over the
-        memory recurrence; otherwise every step runs the whole model, as the deployed policy does.
+        memory recurrence; otherwise every step runs the whole model, as the deployed policy does. ``init``: the bank
+        at the window start (not modified; None = empty); the output's ``bank`` is the bank after the last step.
         """
         tg = self._targets(batch)
         teacher = self.teacher_forcing if teacher is None else teacher
         B, W = tg["step"].shape
-        state = self.init_state(B, device=tg["step"].device)
+        if init is None:
+            state = self.init_state(B, device=tg["step"].device)
+        else:  # write_step rebinds the state's tensors, so a shallow copy leaves ``init`` as it was
+            state = dataclasses.replace(init, alpha_r_log=[], alpha_w_log=[], write_log=[])
         x_all = self.encode(tg["obs"]) if batched_encoder else None  # (adds the planner tokens to tg["obs"])
         outs = []
         for t in range(W):
@@ -408,7 +452,9 @@ class HiMemWAM(nn.Module):
                       "write": (tg["b"][:, t] > 0.5) & tg["b_mask"][:, t]}
             x_t = None if x_all is None else x_all[:, t : t + 1]
             outs.append(self.step(obs, state, teacher=te, valid=tg["step"][:, t], x=x_t))
-        return stack_outputs(outs), tg
+        out = stack_outputs(outs)
+        out.bank = state
+        return out, tg
 
 
 def stack_outputs(outs: list[PassOutput]) -> PassOutput:
@@ -419,5 +465,67 @@ def stack_outputs(outs: list[PassOutput]) -> PassOutput:
 
     act = ActionOutput(actions=cat(lambda o: o.act.actions), logits=cat(lambda o: o.act.logits),
                        means=cat(lambda o: o.act.means), log_std=cat(lambda o: o.act.log_std))
-    kw = {f.name: cat(lambda o, n=f.name: getattr(o, n)) for f in fields(PassOutput) if f.name != "act"}
+    kw = {f.name: cat(lambda o, n=f.name: getattr(o, n)) for f in fields(PassOutput) if f.name not in ("act", "bank")}
     return PassOutput(act=act, **kw)
+
+
+class WindowCarry:
+    """The bank each batch row carries from one training window to the next (``memory.carry_across_windows``).
+
+    The stream batches give row r of every batch either the next window of the episode row r played in the previous
+    batch (it starts at that window's end) or the first window of a new episode (it starts at step 0, with an empty
+    bank). ``start`` checks which, from the batch's episode index and first timestep, and returns the initial banks;
+    ``end`` keeps the final ones. A row that does neither is an error: the batches do not come in streams.
+    """
+
+    def __init__(self):
+        self.state: MemoryState | None = None  # (B rows) the bank after each row's previous window, detached
+        self.episode: Tensor | None = None  # (B,) long: the episode each row played
+        self.next_start: Tensor | None = None  # (B,) long: the step the row's next window of that episode starts at
+
+    def start(self, batch: dict, memory: GatedMemory) -> MemoryState:
+        """The bank each row of ``batch`` starts from: (B, N_max, D_m) tokens, counts, summary."""
+        for key in (C.EPISODE_INDEX, C.TIMESTEP):
+            _require(batch, key, "memory.carry_across_windows tells a row's next window from a new episode by it")
+        episode, start = batch[C.EPISODE_INDEX].long(), batch[C.TIMESTEP][:, 0].long()  # (B,), (B,)
+        B, device = episode.shape[0], episode.device
+        new = start == 0
+        if self.state is None or self.state.tokens.shape[0] != B:
+            goes_on = torch.zeros_like(new)
+            self.state = memory.init_state(B, device=device)
+        else:
+            goes_on = (episode == self.episode.to(device)) & (start == self.next_start.to(device))
+        lost = ~new & ~goes_on
+        if lost.any():
+            r = int(lost.nonzero()[0, 0])
+            was = "nothing" if self.episode is None or self.episode.shape[0] != B else (
+                f"episode {int(self.episode[r])} up to step {int(self.next_start[r])}")
+            raise DataError(f"memory.carry_across_windows: batch row {r} holds episode {int(episode[r])} from step "
+                            f"{int(start[r])}, but that row played {was} before: the rows must continue their episodes "
+                            "window by window (himem.data.sampler.StreamBatches, as stage3.train uses), or set "
+                            "memory.carry_across_windows=false")
+        return self.state.keep_rows(goes_on & ~new)
+
+    def end(self, batch: dict, bank: MemoryState, W: int) -> None:
+        """Keep the bank after the batch's windows of W decision steps, for each row's next window."""
+        self.state = bank
+        self.episode = batch[C.EPISODE_INDEX].long().detach()
+        self.next_start = batch[C.TIMESTEP][:, 0].long().detach() + W
+
+    def state_dict(self) -> dict[str, Tensor]:
+        """The carried banks as tensors (for checkpoints, so a resumed run goes on with them); {} before a batch."""
+        if self.state is None or self.episode is None:
+            return {}
+        st = self.state
+        return {"tokens": st.tokens, "count": st.count, "evicted": st.evicted, "evicted_sum": st.evicted_sum,
+                "slot_steps": st.slot_steps, "episode": self.episode, "next_start": self.next_start}
+
+    def load_state_dict(self, d: dict[str, Tensor], device=None) -> None:
+        """Restore what ``state_dict`` gave ({} empties every row)."""
+        if not d:
+            self.state = self.episode = self.next_start = None
+            return
+        d = {k: v.to(device) for k, v in d.items()}
+        self.state = MemoryState(tokens=d["tokens"], count=d["count"], evicted=d["evicted"], evicted_sum=d["evicted_sum"],
+                                 slot_steps=d["slot_steps"])
+        self.episode, self.next_start = d["episode"], d["next_start"]

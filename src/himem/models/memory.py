@@ -16,7 +16,10 @@ Two ways to run it, which agree (tested):
 * ``read_parallel``: all T steps of a window at once, for training. Given the candidate tokens gamma_tau and
   write flags w_tau of every step, the bank at step t is a *function of the written prefix* tau < t, so
   retrieval is masked attention over the T candidates (mask: tau < t, written, not evicted) plus one
-  summary slot per t.
+  summary slot per t. With an initial state (the bank carried from the episode's previous window,
+  ``memory.carry_across_windows``) its raw tokens are candidates too, visible to every step of the window, and its
+  summary counts in every step's summary; ``state_after`` gives the bank after the window's last step, the next
+  window's initial state.
 
 **Compression U_psi (the paper leaves it open).** Append; when a write would exceed N_max, the oldest raw
 tokens are folded into a single *summary slot* holding the running mean of every evicted token (slot 0,
@@ -114,6 +117,25 @@ class MemoryState:
         m[:, 0] = self.evicted > 0
         return m
 
+    def raw_mask(self) -> Tensor:
+        """(B, N_max) bool: occupied slots that hold a raw token (every occupied slot but the summary)."""
+        return self.valid_mask() & ~self.summary_mask()
+
+    def keep_rows(self, keep: Tensor) -> MemoryState:
+        """A detached copy with the rows where ``keep`` (B,) bool is False emptied (a new episode starts there).
+
+        The gate logs are not copied: a carried training state has none.
+        """
+        k = keep.to(device=self.count.device, dtype=torch.bool)
+        return MemoryState(
+            tokens=torch.where(k[:, None, None], self.tokens.detach(), torch.zeros_like(self.tokens)),
+            count=torch.where(k, self.count, torch.zeros_like(self.count)),
+            evicted=torch.where(k, self.evicted, torch.zeros_like(self.evicted)),
+            evicted_sum=torch.where(k[:, None], self.evicted_sum.detach(), torch.zeros_like(self.evicted_sum)),
+            slot_steps=torch.where(k[:, None], self.slot_steps, torch.full_like(self.slot_steps, -1)),
+            step=self.step,
+        )
+
 
 class GatedMemory(nn.Module):
     """Read gate, write gate, candidate-token network and retrieval attention (state lives in MemoryState)."""
@@ -157,48 +179,105 @@ class GatedMemory(nn.Module):
         return self.token_net(torch.cat([state, z_h, pooled_latent], -1))
 
     # ---- parallel (training) ---------------------------------------------------------------------------------------
-    def bank_masks(self, written: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """From per-step write flags (B, T) bool, the bank of every step t as masks over the T candidates.
+    def bank_masks(self, written: Tensor, init: MemoryState | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """From per-step write flags (B, T) bool, the bank of every step t as masks over the window's candidates.
 
-        Returns raw (B, T, T) [t, tau]: gamma_tau sits raw in M_t; evict (B, T, T): gamma_tau is folded into M_t's
-        summary; n_evicted (B, T) long. With n_t = writes at tau < t and r_tau the write rank of tau,
-        e_t = n_t - (N_max - 1) if n_t > N_max else 0, raw = written & tau < t & r_tau >= e_t, evict = ... & r_tau < e_t.
+        Candidates (axis c, S = P + T of them): the N_max slots of ``init`` (P = N_max; P = 0 without an init, the bank
+        starting empty), then the T steps of the window (c = P + tau). An init slot is a candidate when it holds a raw
+        token; it is visible to every step. Returns raw (B, T, S) [t, c]: candidate c sits raw in M_t; evict (B, T, S):
+        c is folded into M_t's summary; n_evicted (B, T) long: tokens in M_t's summary, counting the init's e0 earlier
+        ones (which only the init's summary holds). With r_c = e0 + (writes before c) the rank of a write among the
+        episode's writes, n_t = the writes before t and e_t = n_t - (N_max - 1) if n_t > N_max else 0:
+        raw = visible & written & r_c >= e_t, evict = visible & written & r_c < e_t.
         """
-        T = written.shape[1]
+        B, T = written.shape
         n_max = self.cfg.max_tokens
-        w = written.long()
-        n_before = torch.cumsum(w, 1) - w  # (B, T) writes at tau < t; also the 0-based rank of a write at tau
+        if init is None:
+            prior = written.new_zeros(B, 0)  # (B, 0)
+            e0 = torch.zeros(B, dtype=torch.long, device=written.device)
+        else:
+            prior, e0 = init.raw_mask(), init.evicted  # (B, N_max), (B,)
+        P = prior.shape[1]
+        cand = torch.cat([prior, written], 1)  # (B, S) written candidates
+        w = cand.long()
+        rank = e0[:, None] + torch.cumsum(w, 1) - w  # (B, S) rank r_c of a write at c
+        n_before = rank[:, P:]  # (B, T) writes before t (the rank a write at t gets)
         n_evicted = torch.where(n_before > n_max, n_before - (n_max - 1), torch.zeros_like(n_before))  # (B, T)
-        causal = torch.ones(T, T, dtype=torch.bool, device=written.device).tril(-1)  # [t, tau]: tau < t
-        prior = causal[None] & written[:, None, :]  # (B, T, T)
-        rank = n_before[:, None, :]  # (B, 1, T) rank of tau
-        raw = prior & (rank >= n_evicted[:, :, None])
-        evict = prior & (rank < n_evicted[:, :, None])
+        visible = torch.ones(T, P + T, dtype=torch.bool, device=written.device).tril(P - 1)  # [t, c]: c < P + t
+        prior_w = visible[None] & cand[:, None, :]  # (B, T, S)
+        rank = rank[:, None, :]  # (B, 1, S)
+        raw = prior_w & (rank >= n_evicted[:, :, None])
+        evict = prior_w & (rank < n_evicted[:, :, None])
         return raw, evict, n_evicted
 
-    def read_parallel(self, x: Tensor, gamma: Tensor, written: Tensor) -> MemoryRead:
-        """x (B, T, D) states, gamma (B, T, D_m) candidate tokens, written (B, T) bool -> MemoryRead over all t."""
+    def read_parallel(self, x: Tensor, gamma: Tensor, written: Tensor, init: MemoryState | None = None) -> MemoryRead:
+        """x (B, T, D) states, gamma (B, T, D_m) candidate tokens, written (B, T) bool -> MemoryRead over all t.
+
+        ``init``: the bank at the window start (carried from the episode's previous window); None = empty.
+        """
         B, T, _ = x.shape
-        raw, evict, n_evicted = self.bank_masks(written)  # (B,T,T), (B,T,T), (B,T)
-        summary = (evict.to(gamma.dtype) @ gamma) / n_evicted.clamp(min=1).unsqueeze(-1).to(gamma.dtype)  # (B, T, D_m)
+        raw, evict, n_evicted = self.bank_masks(written, init)  # (B,T,S), (B,T,S), (B,T); S = P + T candidates
+        cand = gamma if init is None else torch.cat([init.tokens.to(gamma.dtype), gamma], 1)  # (B, S, D_m)
+        S = cand.shape[1]
+        folded = evict.to(gamma.dtype) @ cand  # (B, T, D_m) sum of the candidates folded into M_t's summary
+        if init is not None:
+            folded = folded + init.evicted_sum.to(gamma.dtype)[:, None]  # and the tokens folded before the window
+        summary = folded / n_evicted.clamp(min=1).unsqueeze(-1).to(gamma.dtype)  # (B, T, D_m)
         has_summary = n_evicted > 0  # (B, T)
         summary = summary + self.summary_embed
         q = self.q(x).view(B, T, self.h, self.dh)  # (B, T, H, dh)
-        k = self.k(gamma).view(B, T, self.h, self.dh)  # (B, T, H, dh)   keys of the raw candidates (index tau)
-        v = self.v(gamma).view(B, T, self.h, self.dv)  # (B, T, H, dv)
+        k = self.k(cand).view(B, S, self.h, self.dh)  # (B, S, H, dh)   keys of the raw candidates (index c)
+        v = self.v(cand).view(B, S, self.h, self.dv)  # (B, S, H, dv)
         ks = self.k(summary).view(B, T, self.h, self.dh)  # (B, T, H, dh)  the summary slot of step t
         vs = self.v(summary).view(B, T, self.h, self.dv)
         scale = 1.0 / math.sqrt(self.dh)
-        logits_raw = torch.einsum("bthd,bshd->bhts", q, k) * scale  # (B, H, T, T)
+        logits_raw = torch.einsum("bthd,bshd->bhts", q, k) * scale  # (B, H, T, S)
         logits_sum = torch.einsum("bthd,bthd->bht", q, ks).unsqueeze(-1) * scale  # (B, H, T, 1)
-        logits = torch.cat([logits_raw, logits_sum], -1)  # (B, H, T, T+1)
-        mask = torch.cat([raw, has_summary.unsqueeze(-1)], -1).unsqueeze(1)  # (B, 1, T, T+1)
+        logits = torch.cat([logits_raw, logits_sum], -1)  # (B, H, T, S+1)
+        mask = torch.cat([raw, has_summary.unsqueeze(-1)], -1).unsqueeze(1)  # (B, 1, T, S+1)
         probs = torch.softmax(logits.masked_fill(~mask, torch.finfo(logits.dtype).min), -1) * mask  # 0 on empty rows
-        out = torch.einsum("bhts,bshd->bthd", probs[..., :T], v) + probs[..., T].permute(0, 2, 1).unsqueeze(-1) * vs
+        out = torch.einsum("bhts,bshd->bthd", probs[..., :S], v) + probs[..., S].permute(0, 2, 1).unsqueeze(-1) * vs
         c_m = out.reshape(B, T, self.d)  # (B, T, D)
         bank_size = raw.sum(-1) + has_summary.long()  # (B, T)
         alpha_r, x_tilde = self._gate_read(x, c_m)
         return MemoryRead(c_m=c_m, alpha_r=alpha_r, x_tilde=x_tilde, bank_size=bank_size)
+
+    @torch.no_grad()
+    def state_after(self, gamma: Tensor, written: Tensor, steps: Tensor, init: MemoryState | None = None) -> MemoryState:
+        """The bank after the window's last step, M_T, as a detached MemoryState: the next window's ``init``.
+
+        gamma (B, T, D_m) and written (B, T) bool: the window's candidates and write flags (as for read_parallel);
+        steps (B, T) long: each step's index in its episode (``slot_steps``). It is the state ``write_step`` leaves after
+        the same T writes on ``init`` (tested); ``step`` is init.step + T (rows of a carried training state may sit at
+        different steps of their episodes: their ``slot_steps`` are per row).
+        """
+        with torch.autocast(gamma.device.type, enabled=False):  # the carried bank (and its running sum) stays float32
+            return self._state_after(gamma.float(), written, steps, init)
+
+    def _state_after(self, gamma: Tensor, written: Tensor, steps: Tensor, init: MemoryState | None) -> MemoryState:
+        B, T = written.shape
+        n = self.cfg.max_tokens
+        ext = torch.cat([written, written.new_zeros(B, 1)], 1)  # one more step, t = T, whose bank holds every write
+        raw, evict, n_evicted = self.bank_masks(ext, init)
+        raw, evict, e = raw[:, T, :-1], evict[:, T, :-1], n_evicted[:, T]  # (B, S), (B, S), (B,): M_T (the extra step
+        #                                                                     itself is no candidate)
+        cand = gamma if init is None else torch.cat([init.tokens.float(), gamma], 1)  # (B, S, D_m)
+        cand_steps = steps if init is None else torch.cat([init.slot_steps, steps], 1)  # (B, S)
+        has_summary = e > 0  # (B,)
+        ev_sum = (evict.to(cand.dtype)[:, None] @ cand)[:, 0]  # (B, D_m)
+        newest = torch.where(evict, cand_steps, torch.full_like(cand_steps, -1)).amax(1)  # (B,) newest folded step
+        if init is not None:
+            ev_sum = ev_sum + init.evicted_sum.float()
+            newest = torch.maximum(newest, torch.where(init.evicted > 0, init.slot_steps[:, 0], -1))
+        # raw tokens keep their order, oldest first, after the summary slot (slot 0) when there is one
+        slot = torch.cumsum(raw.long(), 1) - 1 + has_summary.long()[:, None]  # (B, S)
+        at = raw[:, None, :] & (slot[:, None, :] == torch.arange(n, device=raw.device)[None, :, None])  # (B, N, S)
+        tokens = at.to(cand.dtype) @ cand  # (B, N, D_m)
+        slot_steps = torch.where(at.any(-1), (at.long() * cand_steps[:, None, :]).sum(-1), -1)  # (B, N)
+        tokens[:, 0] = torch.where(has_summary[:, None], ev_sum / e.clamp(min=1)[:, None].to(cand.dtype), tokens[:, 0])
+        slot_steps[:, 0] = torch.where(has_summary, newest, slot_steps[:, 0])
+        return MemoryState(tokens=tokens, count=raw.sum(1) + has_summary.long(), evicted=e, evicted_sum=ev_sum,
+                           slot_steps=slot_steps, step=(0 if init is None else init.step) + T)
 
     # ---- sequential (inference) ------------------------------------------------------------------------------------
     def init_state(self, batch: int, device=None, dtype=torch.float32) -> MemoryState:

@@ -11,8 +11,15 @@ Run layout (one experiment root RUN)::
                          the variants and resumed runs; safe to delete between runs
 
 Training items are windows of ``data.window`` decision steps plus K - 1 steps of action/latent targets
-(``data.window = 0``: whole episodes, one window per episode). The bank is empty at each window start and carried
-across the window. For the first ``memory.teacher_warmup_steps`` optimizer steps the writes are teacher-forced
+(``data.window = 0``: whole episodes, one window per episode). The bank is carried across a window. Where it starts:
+
+- ``memory.carry_across_windows = false``: empty at every window start; windows start at any step of an episode;
+- ``memory.carry_across_windows = true``: each episode is cut into consecutive windows (steps 0, W, 2W, ...), each batch
+  row plays one episode's windows in order (``himem.data.sampler.StreamBatches``) and the model carries the row's bank,
+  detached, from each window to the next (``himem.models.himem_wam.WindowCarry``), so it trains on the bank the deployed
+  policy builds over the whole episode.
+
+For the first ``memory.teacher_warmup_steps`` optimizer steps the writes are teacher-forced
 (b_bar, gamma^teach); then they come from alpha^w > eta (see ``himem.models.himem_wam``). The Trainer tells the
 model the optimizer step through ``model.on_step(step)``.
 """
@@ -27,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from himem import constants as C
-from himem.config import HiMemConfig, to_dict
+from himem.config import HiMemConfig, check_carry, to_dict
 from himem.data.store import EpisodeStore, atomic_savez, remove_tmp_leftovers
 from himem.errors import DataError, StaleCacheError
 
@@ -318,12 +325,33 @@ def trim_collate(chunk: int) -> Callable[[list[dict]], dict]:
     return collate
 
 
+def window_starts(cfg: HiMemConfig) -> str:
+    """Where training windows start (``WindowDataset(starts=...)``): at step 0 of each episode (whole episodes), at
+    0, W, 2W, ... (windows played in order, the bank carried between them), or at any step."""
+    check_carry(cfg)
+    if cfg.data.window == 0:
+        return "episode"
+    return "consecutive" if cfg.memory.carry_across_windows else "all"
+
+
 def build_dataset(cfg: HiMemConfig, store: EpisodeStore, stats: dict, episodes, sources: dict, load_images: bool = True):
     from himem.data.sampler import WindowDataset
 
     return WindowDataset(store, cfg.data.cameras, length=window_length(cfg, store, episodes), image_size=cfg.data.image_size,
                          stats=stats, episodes=episodes, sources=sources, in_memory=cfg.data.in_memory,
-                         starts="all" if cfg.data.window > 0 else "episode", load_images=load_images)
+                         starts=window_starts(cfg), stride=cfg.data.window, load_images=load_images)
+
+
+def batch_order(cfg: HiMemConfig, ds) -> Callable | None:
+    """The Trainer's batches: streams of each episode's windows in order when the bank is carried across them
+    (``StreamBatches``); None = the Trainer's shuffled (length-grouped) batches."""
+    if window_starts(cfg) != "consecutive":
+        return None
+    from functools import partial
+
+    from himem.data.sampler import StreamBatches
+
+    return partial(StreamBatches, ds.episode_windows())
 
 
 def build_model(cfg: HiMemConfig, store: EpisodeStore, submodules_fn: Callable | None = None):
@@ -428,5 +456,5 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     full["_stage3"]["window_length"] = ds.L
     trainer = Trainer(model, ds, cfg.train3, out, full, norm_stats=stats, seed=cfg.seed, progress=progress,
                       collate_fn=trim_collate(cfg.data.chunk), desc="stage3" if cfg.memory.enabled else "stage3_no_memory",
-                      inputs=inputs, resume_rules=rules)
+                      inputs=inputs, resume_rules=rules, batch_order=batch_order(cfg, ds))
     return trainer.fit(resume=point or False, stop_at=stop_at)

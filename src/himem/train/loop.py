@@ -5,6 +5,10 @@ items, and a ``TrainConfig``; the loop does the rest: AdamW with linear warmup a
 gradient accumulation and clipping, bf16 autocast on CUDA, DDP/FSDP under ``torchrun``, a
 resumable seeded data order, TensorBoard scalars, a tqdm bar, and atomic checkpoints.
 
+A module may carry state from one batch to the next (Stage III's bank per batch row,
+``memory.carry_across_windows``): ``carry_state() -> dict[str, Tensor]`` and ``load_carry_state(tensors)``. The
+checkpoints keep every rank's carried state (``carry.safetensors``), so a resume goes on with it.
+
 Resuming restores weights, optimizer, schedule, RNG states and the data position, so a run killed
 after step n and resumed produces the same losses as one that never stopped. It starts from the newest intact
 checkpoint and refuses one whose config, seed or data differ from this run's unless the caller accepts the
@@ -142,9 +146,12 @@ class Trainer:
         desc: str = "train",
         inputs: dict[str, Any] | None = None,
         resume_rules: rs.ResumeRules | None = None,
+        batch_order: Callable[..., Any] | None = None,
     ):
         # inputs: what the data is (store fingerprint, episode lists), recorded so a resume can refuse other data;
-        # resume_rules: which config sections a resume must find unchanged (himem.train.resume)
+        # resume_rules: which config sections a resume must find unchanged (himem.train.resume);
+        # batch_order(batch_size=, seed=, rank=, world=): the batches of item indices in place of ResumableBatches (an
+        # endless iterable with the same saved position, .epoch and .offset; e.g. himem.data.sampler.StreamBatches)
         self.inputs, self.resume_rules = dict(inputs or {}), resume_rules or rs.ResumeRules()
         self.cfg, self.run_dir, self.seed = cfg, Path(run_dir), seed
         self.full_config, self.norm_stats = full_config, norm_stats
@@ -174,8 +181,11 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: lr_factor(s, cfg))
         self.step = 0
         lengths = dataset.item_lengths() if cfg.group_by_length and hasattr(dataset, "item_lengths") else None
-        self.batches = ResumableBatches(len(dataset), cfg.batch_size, seed, self.rank, self.world,
-                                        lengths=lengths, group=cfg.group_by_length)
+        if batch_order is not None:
+            self.batches = batch_order(batch_size=cfg.batch_size, seed=seed, rank=self.rank, world=self.world)
+        else:
+            self.batches = ResumableBatches(len(dataset), cfg.batch_size, seed, self.rank, self.world,
+                                            lengths=lengths, group=cfg.group_by_length)
         self.history: list[dict[str, float]] = []  # per optimizer step: loss + metrics (rank 0)
 
     def _wrap(self, module: torch.nn.Module) -> torch.nn.Module:
@@ -234,9 +244,22 @@ class Trainer:
             g.update(saved)
         self.opt.load_state_dict({"state": state, "param_groups": sd["param_groups"]})
 
+    def _carry_tensors(self) -> dict[str, torch.Tensor]:
+        """Every rank's ``module.carry_state()``, keyed ``rank<r>.<name>`` (collective: every rank calls it)."""
+        get = getattr(self.module, "carry_state", None)
+        if get is None:  # (the same module on every rank: none of them carries anything)
+            return {}
+        own = {k: v.detach().cpu() for k, v in get().items()}
+        per_rank = [own]
+        if self.world > 1:
+            per_rank = [None] * self.world
+            dist.all_gather_object(per_rank, own)
+        return {f"rank{r}.{k}": v.contiguous() for r, st in enumerate(per_rank) for k, v in st.items()}
+
     def save(self) -> Path | None:
         tensors, optim_meta = self._optim_tensors()  # collective under FSDP: every rank calls it
         model_state = self._model_state()
+        carry = self._carry_tensors()
         path = None
         if self.rank == 0:
             rng = {"torch": torch.get_rng_state()}
@@ -257,6 +280,8 @@ class Trainer:
                 "inputs": self.inputs,
             }
             arts = self.extra_artifacts() if callable(self.extra_artifacts) else self.extra_artifacts
+            if carry:
+                arts = {**(arts or {}), "carry": carry}
             config = dict(self.full_config)
             config["_checkpoint"] = {"step": self.step, "himem_version": __import__("himem").__version__}
             path = ckpt.write_checkpoint(self.run_dir, self.step, model_state, config, self.norm_stats, tensors, rng,
@@ -286,6 +311,10 @@ class Trainer:
             g["weight_decay"] = self.cfg.weight_decay if i == 0 else 0.0
         self.step = ts["step"]
         self.batches.epoch, self.batches.offset = ts["epoch"], ts["offset"]
+        if hasattr(self.module, "load_carry_state"):  # this rank's carried state ({}: none was saved, start afresh)
+            f, own = path / "carry.safetensors", f"rank{self.rank}."
+            carry = ckpt.load_safetensors(f) if f.exists() else {}
+            self.module.load_carry_state({k[len(own):]: v for k, v in carry.items() if k.startswith(own)})
         rng = ckpt.load_safetensors(path / "rng.safetensors")
         torch.set_rng_state(rng["torch"])
         if "cuda" in rng and torch.cuda.is_available():
