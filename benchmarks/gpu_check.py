@@ -1,6 +1,6 @@
 """A prepared GPU check of the ``paper`` preset, for the rare times a GPU is lent (issue 28 item 5).
 
-    python benchmarks/gpu_check.py                 # on a CUDA machine: about 4 minutes on an H100
+    python benchmarks/gpu_check.py                 # on a CUDA machine: budgeted to end within 5 minutes on an H100
     python benchmarks/gpu_check.py --dry-run       # the same code path on a CPU, tiny sizes, about a minute
 
 No Qwen3-VL weights can be reached, so the planner is a random-init ``Qwen3VLForConditionalGeneration`` of
