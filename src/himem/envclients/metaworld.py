@@ -95,7 +95,11 @@ class MetaWorldEnv:
         """``goal`` i: the benchmark's goal i (evaluation); None: a goal sampled from ``seed`` (collection)."""
         self.env.set_task(self.goals[0 if goal is None else goal % len(self.goals)])
         if goal is None:
-            self.env._freeze_rand_vec = False  # sample a new goal vector at reset, from the env's seeded generator
+            # a new goal vector drawn at reset from the env's generator, seeded here (Meta-World's reset ignores its
+            # seed argument, and an unseeded env draws from numpy's global generator)
+            self.env.seed(seed)
+            self.env.seeded_rand_vec = True
+            self.env._freeze_rand_vec = False
         obs, _ = self.env.reset(seed=seed)
         self._obs = obs
         return self.observation()
