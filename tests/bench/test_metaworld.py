@@ -112,11 +112,11 @@ def test_in_the_metaworld_venv_collect_expert_and_a_served_policy(tmp_path):
     pol = HiMemPolicy(make_model(cfg, proprio_dim=39, action_dim=4), cfg, None)
     with PolicyServer(pol.new_session, metadata=pol.metadata(), port=0) as srv:
         r = subprocess.run([*mod, "eval", "--policy", f"ws://127.0.0.1:{srv.port}", "--out", str(tmp_path / "served"),
-                            "--tasks", "reach-v3", "--episodes", "1", "--videos", "1", "--no-progress"], env=_env(),
+                            "--tasks", "reach-v3", "--episodes", "1", "--videos", "1", "--max-steps", "30", "--no-progress"], env=_env(),
                            capture_output=True, text=True, check=False)
         assert r.returncode == 0, r.stderr[-2000:]
         assert srv.sessions == 1
     row = json.loads((tmp_path / "served" / "episodes.jsonl").read_text())
-    assert row["steps"] >= 1 and row["roundtrip_ms"] > 0 and row["infer_ms"] > 0
+    assert 1 <= row["steps"] <= 30 and row["roundtrip_ms"] > 0 and row["infer_ms"] > 0
     assert Path(row["video"]).stat().st_size > 0
     torch.set_num_threads(os.cpu_count() or 1)

@@ -213,7 +213,7 @@ def _done(path: Path) -> set[tuple[str, int]]:
 
 
 def evaluate(policy: str, tasks: list[str], episodes: int, out: Path, camera: str, size: int, bench_seed: int,
-             videos: int, api_key: str | None = None, progress: bool = True) -> Path:
+             videos: int, api_key: str | None = None, progress: bool = True, max_steps: int | None = None) -> Path:
     """Closed-loop episodes under MT10's protocol into ``out/episodes.jsonl`` (one line per episode; resumable)."""
     out.mkdir(parents=True, exist_ok=True)
     log = out / "episodes.jsonl"
@@ -242,7 +242,7 @@ def evaluate(policy: str, tasks: list[str], episodes: int, out: Path, camera: st
             record = i < videos
             frames = [obs["images"][camera]] if record else []
             rtt, infer, success, steps, t0 = [], [], False, 0, time.time()
-            for steps in range(1, env.max_steps + 1):
+            for steps in range(1, (max_steps or env.max_steps) + 1):
                 if client is None:
                     a = np.clip(expert.get_action(obs["proprio"].astype(np.float64)), -1, 1)
                 else:
@@ -310,6 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--bench-seed", type=int, default=0, help="seed of metaworld.MT10, which draws the 50 goals per task")
     e.add_argument("--videos", type=int, default=2, help="mp4s of the first episodes of each task")
     e.add_argument("--api-key", default=os.environ.get("HIMEM_API_KEY") or None, help="the server's key, if it has one")
+    e.add_argument("--max-steps", type=int, default=None, help="end episodes sooner than the protocol's 500 steps (smoke tests)")
     args = ap.parse_args(argv)
     tasks = _tasks(args.tasks)
     if args.cmd == "collect":
@@ -318,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(meta["tasks"]))
     else:
         print(evaluate(args.policy, tasks, args.episodes, args.out, args.camera, args.size, args.bench_seed, args.videos,
-                       api_key=args.api_key, progress=not args.no_progress))
+                       api_key=args.api_key, progress=not args.no_progress, max_steps=args.max_steps))
     return 0
 
 
