@@ -4,7 +4,8 @@ Layout::
 
     RUN/flow/manifest.json         format, key, store fingerprint, settings, cameras, size, episodes
     RUN/flow/000000.npz            flow (T-1, V, 2, S, S) float16, normalized (Eq. app_flow_norm), + meta
-    RUN/flow/.tmp-*.npz            files being written (ignored, removed by the next run)
+    RUN/flow/.tmp-*.npz            files being written (ignored, removed by the next run, as is a killed
+                                   write's .manifest.json.tmp-*)
 
 Row t of an episode's flow is the transition o_t -> o_{t+1} of every store camera (in the store's
 camera order), with x divided by the view width and y by the view height *before* it is area-averaged
@@ -136,6 +137,8 @@ def compute_cache(
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     remove_tmp_leftovers(root)  # of a killed run
+    for f in root.glob(f".{MANIFEST}.tmp-*"):  # a killed atomic_write_text of the manifest
+        f.unlink(missing_ok=True)
     eps = store.episode_indices()
     if not eps:
         raise DataError(f"store {store.root}: has no episodes; collect or import episodes before computing flow")
