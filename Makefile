@@ -12,7 +12,7 @@ APT_PACKAGES := make python3-venv libegl1 libgl1-mesa-dri libopengl0
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv system-deps install install-test quickstart test test-fast lint env-metaworld
+.PHONY: venv system-deps install install-test quickstart test test-fast lint env-metaworld env-lerobot lerobot-smoke
 
 venv:
 	@if [ "$(PY)" = "$(VENV)/bin/python" ] && [ ! -x "$(PY)" ]; then python3 -m venv $(VENV); fi
@@ -48,3 +48,25 @@ env-metaworld:
 	@[ -x .venv-metaworld/bin/python ] || python3 -m venv .venv-metaworld
 	.venv-metaworld/bin/python -m pip install -q -r envs/metaworld/requirements.txt
 	.venv-metaworld/bin/python -m pip install -q --no-deps -e .
+
+# LeRobot 0.6.1 in its own Python 3.12 venv (it needs Python >= 3.12, torch < 2.12, numpy < 2.3): LeRobot's own
+# dataset reader, lerobot-train and a policy server around its checkpoints (envs/lerobot; docs/peers.md). PY312 is
+# the first Python 3.12 that runs: python3.12 on PATH, else a pyenv 3.12. About 5 GiB (PyPI's torch is the CUDA build).
+PY312 ?= $(shell for p in python3.12 $(HOME)/.pyenv/versions/3.12*/bin/python3.12 /usr/local/bin/python3.12 /usr/bin/python3.12; do \
+	"$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1 && { command -v "$$p"; break; }; done)
+
+env-lerobot:
+	@[ -n "$(PY312)" ] && "$(PY312)" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null || { \
+	echo "env-lerobot: needs Python 3.12 (LeRobot 0.6.1 requires >= 3.12; this venv is built and tested with 3.12)." >&2; \
+	echo "  none found (PY312='$(PY312)'); install one (pyenv install 3.12, apt install python3.12-venv)" >&2; \
+	echo "  and pass it: make env-lerobot PY312=/path/to/python3.12" >&2; exit 1; }
+	@[ -x .venv-lerobot/bin/python ] || "$(PY312)" -m venv .venv-lerobot
+	.venv-lerobot/bin/python -m pip install -q -r envs/lerobot/requirements.txt
+	.venv-lerobot/bin/python -m pip install -q --no-deps -e .
+
+# From a fresh state: collect 4 demonstrations, export them, check them with LeRobot's reader, train ACT (and DP) for
+# a few steps, serve the checkpoint and evaluate it with `himem eval --policy ws://`. Minutes, not a benchmark.
+SMOKE_OUT ?= runs/lerobot-smoke
+lerobot-smoke: env-lerobot
+	$(MAKE) install EXTRAS=$(EXTRAS),lerobot
+	PY=$(PY) bash envs/lerobot/smoke.sh $(SMOKE_OUT)
