@@ -175,3 +175,13 @@ def test_length_grouped_batches_cover_each_epoch_and_resume_exactly():
     nxt = [next(it) for _ in range(3)]
     resumed = iter(ResumableBatches(40, 4, seed=1, lengths=lengths, group=5, epoch=1, offset=0))
     assert [next(resumed) for _ in range(3)] == nxt
+
+
+def test_a_killed_checkpoint_writes_leftover_is_removed_by_the_next_write(tmp_path):
+    """kill -9 inside write_checkpoint leaves .step_N.tmp-*/ (a whole model's size); the next write removes it."""
+    left = tmp_path / ckpt.CKPT_DIR / ".step_000004.tmp-deadbeef"
+    left.mkdir(parents=True)
+    (left / "model.safetensors").write_bytes(b"partial")
+    final = ckpt.write_checkpoint(tmp_path, 8, {"w": torch.zeros(2)}, {}, None, {}, {}, {"step": 8})
+    assert final.name == "step_000008" and not left.exists()
+    assert not any(p.name.startswith(".step_") for p in (tmp_path / ckpt.CKPT_DIR).iterdir())

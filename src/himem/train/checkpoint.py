@@ -161,6 +161,10 @@ def write_checkpoint(
 ) -> Path:
     d = Path(run_dir) / CKPT_DIR
     d.mkdir(parents=True, exist_ok=True)
+    # A run directory has one checkpoint writer (rank 0), so any other temporary checkpoint here is a killed write's
+    # leftover (a whole model's size): remove it before writing the next.
+    for left in d.glob(".step_*.tmp-*"):
+        shutil.rmtree(left, ignore_errors=True)
     name = f"step_{step:06d}"
     tmp = d / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
