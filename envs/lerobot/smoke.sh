@@ -51,7 +51,7 @@ step collect collect.log "$PY" -m himem.cli.main collect --task pick_place --epi
   --image-size 32 --workers 1
 # Every collected episode keeps its final observation with no action (action_mask False on the last step), so the
 # export writes those frames with action 0 and the himem.action_mask feature (LeRobot's policies ignore the feature).
-step export export.log "$PY" -m himem.cli.main export-lerobot "$OUT/store" --out "$OUT/lerobot" --action-free mask --no-progress
+step export export.log "$PY" -m himem.cli.main export-lerobot "$OUT/store" --out "$OUT/lerobot" --no-progress
 step check_dataset check_dataset.log "$LPY" envs/lerobot/check_dataset.py "$OUT/lerobot" --json "$OUT/check_dataset.json"
 
 # Tiny configs: the plumbing, in seconds a step on 2 cores. Without ImageNet weights (no hub here); Diffusion

@@ -309,3 +309,28 @@ def test_errors_name_the_problem(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["episodes"] == 1 and out["frames"] == 4 and out["out"] == str(tmp_path / "c")
     assert json.loads((tmp_path / "c" / "meta" / "info.json").read_text())["data_files_size_in_mb"] == 100
+
+
+def test_trailing_unlabelled_steps_are_trimmed_by_default(tmp_path):
+    """himem collect records the final observation after the last action (its action_mask False): the default export
+    writes such an episode without it; one with an unlabelled step elsewhere is left out; skip leaves out both."""
+    st = EpisodeStore.create(tmp_path / "store", cameras={"front": (32, 32), "wrist": (24, 32)}, proprio_dim=3,
+                             action_dim=2, fps=10.0)
+    tail, middle = episode(0, 8), episode(1, 7)
+    tail.action_mask = np.array([True] * 7 + [False])
+    middle.action_mask = np.array([True] * 3 + [False] + [True] * 3)
+    st.append(tail)
+    st.append(middle)
+    st.append(episode(2, 6))
+    with pytest.warns(RuntimeWarning, match="1 episodes with unlabelled steps"):
+        s = export_lerobot(st, tmp_path / "trim", progress=False)
+    assert s["episodes"] == 2 and s["skipped_action_free"] == [1] and s["trimmed_trailing_steps"] == {0: 1}
+    info = json.loads((tmp_path / "trim" / "meta" / "info.json").read_text())
+    assert info["total_frames"] == 7 + 6
+    back = LeRobotDataset(tmp_path / "trim").read_episode(0)
+    np.testing.assert_array_equal(back.action, tail.action[:7])
+    np.testing.assert_array_equal(back.proprio, tail.proprio[:7])
+    assert back.images["front"].shape[0] == 7
+    with pytest.warns(RuntimeWarning, match="2 episodes with unlabelled steps"):
+        s = export_lerobot(st, tmp_path / "skip", ExportOptions(action_free="skip"), progress=False)
+    assert s["episodes"] == 1 and s["skipped_action_free"] == [0, 1]

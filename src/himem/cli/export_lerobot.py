@@ -24,9 +24,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", default=None, help="which store episodes: A:B (B excluded) or a comma list (default: all)")
     p.add_argument("--fps-override", type=int, default=None,
                    help="write this (integer) fps instead of the store's; frames are relabelled, not resampled")
-    p.add_argument("--action-free", choices=("skip", "mask"), default="skip",
-                   help="episodes with unlabelled steps: skip them (default; LeRobot trains on every frame's action) or "
-                        "mask: write action 0 there plus a bool feature himem.action_mask")
+    p.add_argument("--action-free", choices=("trim", "skip", "mask"), default="trim",
+                   help="unlabelled steps (LeRobot trains on every frame's action): trim (default) writes an episode "
+                        "without its trailing unlabelled steps (himem collect's final observation) and skips episodes with "
+                        "others; skip leaves out every episode with one; mask writes action 0 there plus a bool feature "
+                        "himem.action_mask")
     p.add_argument("--robot-type", default=None, help="info.json robot_type (default: the store's, from an import, else null)")
     p.add_argument("--no-extras", action="store_true", help="do not write the store's per-step extras as features")
     p.add_argument("--data-file-mb", type=float, default=100, help="start a new data parquet file past this size (LeRobot: 100)")

@@ -17,8 +17,11 @@ Mapping: ``images[cam]`` -> ``observation.images.<cam>`` (dtype video), ``propri
 their own name. The himem task name, ``metadata`` and per-step metadata lists have no place in LeRobot's layout and are
 not written (``himem import-lerobot --task NAME`` names the task again).
 
-Action-free steps (``action_mask`` False): LeRobot has no label mask and trains on every frame's action, so by default
-(``action_free="skip"``) an episode with any unlabelled step is left out, with a warning and its index in the summary.
+Action-free steps (``action_mask`` False): LeRobot has no label mask and trains on every frame's action. By default
+(``action_free="trim"``) an episode whose unlabelled steps are only its last ones (what ``himem collect`` records: the
+final observation, after the last action) is written without them, and an episode with unlabelled steps anywhere else
+is left out, with a warning and its index in the summary; ``action_free="skip"`` leaves out every episode with an
+unlabelled step.
 ``action_free="mask"`` writes them: action 0 on unlabelled steps, plus a bool feature ``himem.action_mask`` (True where
 labelled) on every frame of the dataset. Its name starts with neither ``observation`` nor ``action``, so LeRobot's
 policies (``dataset_to_policy_features``) ignore it; a training script that wants to mask the loss reads it.
@@ -84,7 +87,7 @@ STATE, ACTION, IMAGES = "observation.state", "action", "observation.images."
 MASK_FEATURE = "himem.action_mask"
 DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # LeRobot adds these itself
 PARTIAL = ".partial"
-ACTION_FREE = ("skip", "mask")
+ACTION_FREE = ("trim", "skip", "mask")
 
 
 # ---- statistics, as lerobot/datasets/compute_stats.py computes them -------------------------------------------------
@@ -175,7 +178,8 @@ class ExportOptions:
     cameras: tuple[str, ...] | None = None  # store cameras to write (None: all), each as observation.images.<cam>
     episodes: tuple[int, ...] | None = None  # store episode indices, in this order (None: all, in index order)
     fps_override: int | None = None  # write this fps instead of the store's (frames are relabelled, not resampled)
-    action_free: str = "skip"  # episodes with unlabelled steps: "skip" them, or "mask" (action 0 + himem.action_mask)
+    action_free: str = "trim"  # unlabelled steps: "trim" trailing ones (skip episodes with others), "skip" every episode
+    #                            that has one, or "mask" (action 0 + himem.action_mask)
     robot_type: str | None = None  # info.json robot_type (None: the store's, from an import, else null)
     extras: bool = True  # write the numeric per-step extras every exported episode shares as features
     chunks_size: int = CHUNKS_SIZE
@@ -262,6 +266,7 @@ class _Plan:
         if not wanted:
             raise DataError(f"store {store.root}: no episodes to export; collect or import some first")
         self.skipped: list[int] = []
+        self.trimmed: dict[int, int] = {}  # store index -> trailing unlabelled steps left out (action_free="trim")
         self.episodes: list[_Planned] = []
         self.tasks: dict[str, int] = {}
         fps_seen: dict[float, int] = {}
@@ -272,8 +277,16 @@ class _Plan:
         for i in wanted:
             inf = store.info(i)
             ep = store.read_window(i, 0, inf.length, cameras=[])  # no frames: the mask, proprio, extras
-            masked = not bool(np.all(ep.action_mask))
-            if masked and opts.action_free == "skip":
+            mask = np.asarray(ep.action_mask, bool)
+            length = int(inf.length)
+            if opts.action_free == "trim" and not mask.all():
+                labelled = np.flatnonzero(mask)
+                tail = int(labelled[-1]) + 1 if labelled.size else 0
+                if tail >= 2 and mask[:tail].all():  # unlabelled steps only at the end: written without them
+                    length = tail
+                    self.trimmed[i] = int(inf.length) - tail
+            masked = not bool(mask[:length].all())
+            if masked and opts.action_free in ("skip", "trim"):
                 self.skipped.append(i)
                 continue
             fps_seen.setdefault(float(inf.fps), i)
@@ -292,8 +305,8 @@ class _Plan:
                         del extras[k]
             task = inf.instruction or inf.task
             self.tasks.setdefault(task, len(self.tasks))
-            self.episodes.append(_Planned(i, len(self.episodes), inf.length, start, task, self.tasks[task], masked))
-            start += inf.length
+            self.episodes.append(_Planned(i, len(self.episodes), length, start, task, self.tasks[task], masked))
+            start += length
         if not self.episodes:
             raise DataError(f"store {store.root}: all {len(wanted)} episodes to export have unlabelled steps "
                             "(action_mask False) and were skipped; LeRobot trains on every frame's action. Pass "
@@ -585,15 +598,15 @@ class _Export:
         return {"store": str(self.store.root), "out": str(self.root), "codebase_version": CODEBASE_VERSION,
                 "episodes": len(plan.episodes), "frames": plan.frames, "tasks": len(plan.tasks), "fps": plan.fps,
                 "cameras": [IMAGES + c for c in plan.cameras], "staged_now": staged, "resumed_already_staged": resumed,
-                "skipped_action_free": plan.skipped, "action_mask_feature": plan.mask,
+                "skipped_action_free": plan.skipped, "trimmed_trailing_steps": plan.trimmed, "action_mask_feature": plan.mask,
                 "extras": sorted(plan.extras), "extras_left_out": plan.extras_left_out}
 
     # -- one episode, staged ---------------------------------------------------------------------------------------
     def _stage(self, plan: _Plan, p: _Planned, staged_dir: Path) -> None:
         tmp = staged_dir / f".tmp-{uuid.uuid4().hex[:12]}"
         tmp.mkdir()
-        ep = self.store.read_episode(p.store_index, cameras=plan.cameras)
         T, fps = p.length, plan.fps
+        ep = self.store.read_window(p.store_index, 0, T, cameras=plan.cameras)  # T < the stored length when trimmed
         ts = np.arange(T) / fps  # LeRobot's frame_index / fps, kept as float64 for the stats, float32 in the table
         values: dict[str, np.ndarray] = {ACTION: ep.action, STATE: ep.proprio}
         if plan.mask:
