@@ -115,21 +115,17 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     """
     from himem.data.normalize import load_or_compute_stats
     from himem.train.loop import Trainer
-    from himem.train.resume import open_resume
+    from himem.train.resume import run_data
     from himem.train.seed import seed_everything
 
     run = Path(run)
     store = require_store(cfg)
     flow_src = check_flow(cfg, run, store)  # refuses a stale or missing cache
     seed_everything(cfg.seed)
-    train_eps, val_eps = split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed)
-    inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": train_eps, "val_episodes": val_eps}
-    point = open_resume(run / "stage1", config=to_dict(cfg), train=cfg.train1, rules=RESUME_RULES, seed=cfg.seed,
-                        inputs=inputs, allow_changes=allow_changes, desc="stage1") if resume else None
-    if point is not None:  # the checkpoint's data: its split and the stats its weights were trained with
-        inputs = point.data(inputs, store.episode_indices())
-        train_eps, val_eps = inputs["train_episodes"], inputs["val_episodes"]
-    stats = point.norm_stats if point is not None and point.norm_stats is not None else load_or_compute_stats(store)
+    data = run_data(run / "stage1", store, split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed),
+                    lambda: load_or_compute_stats(store), resume=resume, config=to_dict(cfg), train=cfg.train1,
+                    rules=RESUME_RULES, seed=cfg.seed, allow_changes=allow_changes, desc="stage1")
+    train_eps, val_eps, stats, inputs, point = data.train_episodes, data.val_episodes, data.stats, data.inputs, data.point
     ds = _dataset(store, cfg.data.cameras, cfg.data.image_size, stats, train_eps, flow_src, cfg.data.in_memory)
     model, kw = build_model(cfg, store, flow_src.size)
     full = to_dict(cfg)

@@ -435,7 +435,7 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     from himem.data.normalize import load_or_compute_stats
     from himem.stages.stage1 import split_episodes
     from himem.train.loop import Trainer
-    from himem.train.resume import open_resume
+    from himem.train.resume import run_data
     from himem.train.seed import seed_everything
 
     run = Path(run)
@@ -447,14 +447,10 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
         raise StaleCacheError(f"skill labels {run / 'skills'} have D_h={labels.skill_dim} but skills.dims[-1]={cfg.skills.skill_dim}; "
                               f"re-run `{labels.refresh}` with this config")
     seed_everything(cfg.seed)
-    train_eps, val_eps = split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed)
-    inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": train_eps, "val_episodes": val_eps}
-    point = open_resume(run / "stage2", config=to_dict(cfg), train=cfg.train2, rules=POLICY_RESUME_RULES, seed=cfg.seed,
-                        inputs=inputs, allow_changes=allow_changes, desc="stage2/policy") if resume else None
-    if point is not None:  # the checkpoint's data: its split and the stats its weights were trained with
-        inputs = point.data(inputs, store.episode_indices())
-        train_eps, val_eps = inputs["train_episodes"], inputs["val_episodes"]
-    stats = point.norm_stats if point is not None and point.norm_stats is not None else load_or_compute_stats(store)
+    data = run_data(run / "stage2", store, split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed),
+                    lambda: load_or_compute_stats(store), resume=resume, config=to_dict(cfg), train=cfg.train2,
+                    rules=POLICY_RESUME_RULES, seed=cfg.seed, allow_changes=allow_changes, desc="stage2/policy")
+    train_eps, val_eps, stats, inputs, point = data.train_episodes, data.val_episodes, data.stats, data.inputs, data.point
     pds = policy_dataset(cfg, store, stats, train_eps, latents, labels)
     policy = LatentPolicy(cfg, store.proprio_dim, latents.latent_dim, cfg.skills.skill_dim)
     from himem.models.encoder import init_palette_from_store

@@ -370,7 +370,7 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     from himem.data.normalize import load_or_compute_stats
     from himem.stages.stage1 import require_store, split_episodes
     from himem.train.loop import Trainer
-    from himem.train.resume import ResumeRules, open_resume
+    from himem.train.resume import ResumeRules, run_data
     from himem.train.seed import seed_everything
 
     torch.set_flush_denormal(True)  # denormal floats make small CPU models 10-30x slower late in training
@@ -378,15 +378,11 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     store = require_store(cfg)
     seed_everything(cfg.seed)
     out = stage_dir(cfg, run)
-    train_eps, val_eps = split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed)
-    inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": train_eps, "val_episodes": val_eps}
     rules = ResumeRules(train_key="train3")  # every section but train1 / train2
-    point = open_resume(out, config=to_dict(cfg), train=cfg.train3, rules=rules, seed=cfg.seed, inputs=inputs,
-                        allow_changes=allow_changes, desc=out.name) if resume else None
-    if point is not None:  # the checkpoint's data: its split and the stats its weights were trained with
-        inputs = point.data(inputs, store.episode_indices())
-        train_eps, val_eps = inputs["train_episodes"], inputs["val_episodes"]
-    stats = point.norm_stats if point is not None and point.norm_stats is not None else load_or_compute_stats(store)
+    data = run_data(out, store, split_episodes(store.episode_indices(), cfg.data.val_fraction, cfg.seed),
+                    lambda: load_or_compute_stats(store), resume=resume, config=to_dict(cfg), train=cfg.train3,
+                    rules=rules, seed=cfg.seed, allow_changes=allow_changes, desc=out.name)
+    train_eps, val_eps, stats, inputs, point = data.train_episodes, data.val_episodes, data.stats, data.inputs, data.point
     sources = default_sources(cfg, run, store) if sources is None else dict(sources)
     model = build_model(cfg, store, submodules_fn)
     full = to_dict(cfg)

@@ -293,3 +293,30 @@ def check_state(own: dict[str, Any], saved: dict[str, Any], point: ResumePoint, 
            if k0 and not k0[0].startswith("_") else "restore what changed to resume")
     raise ConfigError(f"{desc}: cannot resume from {point.path}: {what}; {why}. A resume cannot change the model's "
                       f"shapes: {fix}, or train into a new --run")
+
+
+@dataclass
+class RunData:
+    """The episodes and normalisation stats a stage trains on: a fresh run's, or on resume its checkpoint's."""
+
+    train_episodes: list[int]
+    val_episodes: list[int]
+    stats: Any
+    inputs: dict[str, Any]  # the data identity the Trainer records (store fingerprint, the split)
+    point: ResumePoint | None  # the checkpoint to resume from (None: a fresh run)
+
+
+def run_data(run_dir: str | os.PathLike, store, split: tuple[list[int], list[int]], compute_stats, *, resume: bool,
+             config: dict[str, Any], train, rules: ResumeRules, seed: int, allow_changes: bool, desc: str) -> RunData:
+    """A stage's data, checked against its checkpoint: ``split`` and ``compute_stats()`` for a fresh run; on resume
+    (``open_resume`` refuses a changed run unless ``allow_changes``) the checkpoint's split and the stats its weights
+    were trained with, so a resumed run never sees other inputs than it started on."""
+    train_eps, val_eps = split
+    inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": train_eps, "val_episodes": val_eps}
+    point = open_resume(run_dir, config=config, train=train, rules=rules, seed=seed, inputs=inputs,
+                        allow_changes=allow_changes, desc=desc) if resume else None
+    if point is not None:
+        inputs = point.data(inputs, store.episode_indices())
+        train_eps, val_eps = inputs["train_episodes"], inputs["val_episodes"]
+    stats = point.norm_stats if point is not None and point.norm_stats is not None else compute_stats()
+    return RunData(train_eps, val_eps, stats, inputs, point)
