@@ -339,3 +339,21 @@ def test_full_scales_the_budget_by_its_tasks(tmp_path, monkeypatch):
     assert full.budget_scale == len(full.tasks) / 4 == 2.5 and full.eval_episodes == 100
     assert one.budget_scale == 1.0 and default.budget_scale == 1.0 and len(default.tasks) == 4
     assert full.preset == one.preset == default.preset == "quickstart"
+
+
+def test_a_run_recorded_before_a_field_existed_resumes_at_its_default(tmp_path):
+    """A config field added since a run started is absent from its record: at its dataclass default (the behaviour
+    before the field existed) the run resumes; at another value it is refused like any change."""
+    import json
+
+    from himem.quickstart.run import Pipeline
+
+    out = tmp_path / "qs"
+    Pipeline(QuickstartOptions(out=out)).check_same_experiment()
+    f = out / ".done" / "experiment.json"
+    old = json.loads(f.read_text())
+    del old["config"]["memory"]["write_threshold"]  # as if the field were added after this run started
+    f.write_text(json.dumps(old))
+    Pipeline(QuickstartOptions(out=out)).check_same_experiment()  # the current value is the dataclass default: no error
+    with pytest.raises(ConfigError, match=r"config.memory.write_threshold: '<missing>' -> 0.25"):
+        Pipeline(QuickstartOptions(out=out, overrides=["memory.write_threshold=0.25"])).check_same_experiment()

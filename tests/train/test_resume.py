@@ -133,3 +133,17 @@ def test_every_checkpoint_damaged_is_a_named_error(tmp_path):
         (c / "train_state.json").write_text("{")
     with pytest.raises(DataError, match="every checkpoint .* is damaged .*step_000004: train_state.json is truncated"):
         trainer(tmp_path).fit(resume=True)
+
+
+def test_a_field_added_since_the_checkpoint_is_no_difference_at_its_default():
+    """A config field added after a run started (absent from its record) at its dataclass default is the old
+    behaviour, so a resume accepts it; at another value it is a change like any other."""
+    from himem.config import HiMemConfig, get_preset, to_dict
+    from himem.config.base import _NO_DEFAULT, added_at_default, field_default
+
+    cfg = to_dict(get_preset("tiny"))
+    assert field_default(HiMemConfig, "data.window") == 32 and field_default(HiMemConfig, "memory.nope") is _NO_DEFAULT
+    assert added_at_default(HiMemConfig, "memory.write_threshold", "<missing>", cfg["memory"]["write_threshold"], "<missing>")
+    assert not added_at_default(HiMemConfig, "memory.write_threshold", "<missing>", 0.123, "<missing>")
+    assert not added_at_default(HiMemConfig, "memory.write_threshold", 0.5, 0.5 + 1, "<missing>")
+    assert not added_at_default(HiMemConfig, "memory.no_such_field", "<missing>", 1, "<missing>")

@@ -100,6 +100,38 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     return value
 
 
+_NO_DEFAULT = object()
+
+
+def field_default(cls: type, dotted: str) -> Any:
+    """The dataclass default of ``section.field`` under ``cls`` (e.g. HiMemConfig, "memory.window"), as ``to_dict``
+    writes it; ``_NO_DEFAULT`` when the key names no field with a default."""
+    tp: Any = cls
+    *path, name = dotted.split(".")
+    for part in path:
+        if not _is_dataclass_type(tp) or part not in _field_types(tp):
+            return _NO_DEFAULT
+        tp = _field_types(tp)[part]
+    if not _is_dataclass_type(tp):
+        return _NO_DEFAULT
+    for f in dataclasses.fields(tp):
+        if f.name == name:
+            if f.default is not dataclasses.MISSING:
+                return to_dict(f.default)
+            if f.default_factory is not dataclasses.MISSING:
+                return to_dict(f.default_factory())
+    return _NO_DEFAULT
+
+
+def added_at_default(cls: type, dotted: str, old: Any, new: Any, missing: Any) -> bool:
+    """A field the old record does not have (``old is missing``: it was added since) whose new value is its dataclass
+    default. New fields default to the behaviour before they existed, so such a difference changes nothing."""
+    if old != missing:
+        return False
+    d = field_default(cls, dotted)
+    return d is not _NO_DEFAULT and d == new
+
+
 def from_dict(cls: type[T], d: dict, where: str = "config") -> T:
     """JSON dict -> dataclass; unknown keys are errors with a did-you-mean."""
     types_ = _field_types(cls)

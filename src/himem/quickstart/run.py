@@ -161,7 +161,10 @@ class Pipeline:
             before = json.loads(f.read_text())
         except ValueError as e:
             raise ConfigError(f"{f}: corrupt ({e}); delete it to accept the current options for this run") from None
-        diffs = [f"{k}: {a!r} -> {b!r}" for k, a, b in _dict_diff(before, now) if not _resume_exempt(k)]
+        from himem.config.base import added_at_default
+
+        diffs = [f"{k}: {a!r} -> {b!r}" for k, a, b in _dict_diff(before, now) if not _resume_exempt(k)
+                 and not (k.startswith("config.") and added_at_default(HiMemConfig, k[len("config."):], a, b, "<missing>"))]
         if diffs:
             raise ConfigError(f"--out {self.out} was started as another experiment ({'; '.join(diffs[:6])}"
                               f"{f'; and {len(diffs) - 6} more' if len(diffs) > 6 else ''}). A re-run resumes the finished "

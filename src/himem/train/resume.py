@@ -206,10 +206,15 @@ def differences(point: ResumePoint, *, config: dict[str, Any], train, rules: Res
                 world: int = 1, inputs: dict[str, Any] | None = None, norm_stats: Any = None) -> list[str]:
     """Every difference between the checkpoint and the run about to start that a resume refuses, as 'key: old -> new'."""
     out: list[str] = []
+    from himem.config import HiMemConfig
+    from himem.config.base import added_at_default
+    from himem.config.train import TrainConfig
+
     old, new = flatten(_plain(point.config)), flatten(_plain(config))
     for k in sorted(set(old) | set(new)):
-        if _compared(k, rules) and not _exempt(k, rules) and old.get(k, _MISSING) != new.get(k, _MISSING):
-            out.append(f"{k}: {old.get(k, _MISSING)!r} -> {new.get(k, _MISSING)!r}")
+        a, b = old.get(k, _MISSING), new.get(k, _MISSING)
+        if _compared(k, rules) and not _exempt(k, rules) and a != b and not added_at_default(HiMemConfig, k, a, b, _MISSING):
+            out.append(f"{k}: {a!r} -> {b!r}")
     ts = point.train_state
     t_new = _plain(dataclasses.asdict(train) if dataclasses.is_dataclass(train) else dict(train))
     t_old = ts.get("train") or (point.config.get(rules.train_key) if rules.train_key else None)
@@ -218,7 +223,7 @@ def differences(point: ResumePoint, *, config: dict[str, Any], train, rules: Res
         label = rules.train_key or "train"
         for k in sorted(set(t_old) | set(t_new)):
             a, b = t_old.get(k, _MISSING), t_new.get(k, _MISSING)
-            if a == b or k in TRAIN_EXEMPT:
+            if a == b or k in TRAIN_EXEMPT or added_at_default(TrainConfig, k, a, b, _MISSING):
                 continue
             if k == "warmup_steps" and isinstance(a, int) and isinstance(b, int) and point.step >= max(a, b):
                 continue  # both warmups are over: the change only reshapes the rest of the cosine, as steps does
