@@ -206,10 +206,15 @@ def differences(point: ResumePoint, *, config: dict[str, Any], train, rules: Res
                 world: int = 1, inputs: dict[str, Any] | None = None, norm_stats: Any = None) -> list[str]:
     """Every difference between the checkpoint and the run about to start that a resume refuses, as 'key: old -> new'."""
     out: list[str] = []
+    from himem.config import HiMemConfig
+    from himem.config.base import added_at_default
+    from himem.config.train import TrainConfig
+
     old, new = flatten(_plain(point.config)), flatten(_plain(config))
     for k in sorted(set(old) | set(new)):
-        if _compared(k, rules) and not _exempt(k, rules) and old.get(k, _MISSING) != new.get(k, _MISSING):
-            out.append(f"{k}: {old.get(k, _MISSING)!r} -> {new.get(k, _MISSING)!r}")
+        a, b = old.get(k, _MISSING), new.get(k, _MISSING)
+        if _compared(k, rules) and not _exempt(k, rules) and a != b and not added_at_default(HiMemConfig, k, a, b, _MISSING):
+            out.append(f"{k}: {a!r} -> {b!r}")
     ts = point.train_state
     t_new = _plain(dataclasses.asdict(train) if dataclasses.is_dataclass(train) else dict(train))
     t_old = ts.get("train") or (point.config.get(rules.train_key) if rules.train_key else None)
@@ -218,7 +223,7 @@ def differences(point: ResumePoint, *, config: dict[str, Any], train, rules: Res
         label = rules.train_key or "train"
         for k in sorted(set(t_old) | set(t_new)):
             a, b = t_old.get(k, _MISSING), t_new.get(k, _MISSING)
-            if a == b or k in TRAIN_EXEMPT:
+            if a == b or k in TRAIN_EXEMPT or added_at_default(TrainConfig, k, a, b, _MISSING):
                 continue
             if k == "warmup_steps" and isinstance(a, int) and isinstance(b, int) and point.step >= max(a, b):
                 continue  # both warmups are over: the change only reshapes the rest of the cosine, as steps does
@@ -293,3 +298,30 @@ def check_state(own: dict[str, Any], saved: dict[str, Any], point: ResumePoint, 
            if k0 and not k0[0].startswith("_") else "restore what changed to resume")
     raise ConfigError(f"{desc}: cannot resume from {point.path}: {what}; {why}. A resume cannot change the model's "
                       f"shapes: {fix}, or train into a new --run")
+
+
+@dataclass
+class RunData:
+    """The episodes and normalisation stats a stage trains on: a fresh run's, or on resume its checkpoint's."""
+
+    train_episodes: list[int]
+    val_episodes: list[int]
+    stats: Any
+    inputs: dict[str, Any]  # the data identity the Trainer records (store fingerprint, the split)
+    point: ResumePoint | None  # the checkpoint to resume from (None: a fresh run)
+
+
+def run_data(run_dir: str | os.PathLike, store, split: tuple[list[int], list[int]], compute_stats, *, resume: bool,
+             config: dict[str, Any], train, rules: ResumeRules, seed: int, allow_changes: bool, desc: str) -> RunData:
+    """A stage's data, checked against its checkpoint: ``split`` and ``compute_stats()`` for a fresh run; on resume
+    (``open_resume`` refuses a changed run unless ``allow_changes``) the checkpoint's split and the stats its weights
+    were trained with, so a resumed run never sees other inputs than it started on."""
+    train_eps, val_eps = split
+    inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": train_eps, "val_episodes": val_eps}
+    point = open_resume(run_dir, config=config, train=train, rules=rules, seed=seed, inputs=inputs,
+                        allow_changes=allow_changes, desc=desc) if resume else None
+    if point is not None:
+        inputs = point.data(inputs, store.episode_indices())
+        train_eps, val_eps = inputs["train_episodes"], inputs["val_episodes"]
+    stats = point.norm_stats if point is not None and point.norm_stats is not None else compute_stats()
+    return RunData(train_eps, val_eps, stats, inputs, point)
