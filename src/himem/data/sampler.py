@@ -151,7 +151,27 @@ class WindowDataset(Dataset):
         return item
 
 
-class StreamBatches:
+class EpochBatches:
+    """Endless batches from a subclass's ``_epoch_batches(epoch)``, resumable at (epoch, offset): the position a
+    checkpoint saves. Deterministic per epoch, so a resumed run yields exactly the batches an uninterrupted one would."""
+
+    epoch: int
+    offset: int
+
+    def _epoch_batches(self, epoch: int) -> list[list[int]]:
+        raise NotImplementedError
+
+    def __iter__(self):
+        while True:
+            batches = self._epoch_batches(self.epoch)
+            while self.offset < len(batches):
+                b = batches[self.offset]
+                self.offset += 1
+                yield b
+            self.epoch, self.offset = self.epoch + 1, 0
+
+
+class StreamBatches(EpochBatches):
     """Endless seeded batches of item indices in which every batch row is a stream: row r of a batch holds the window
     that follows row r's window of the previous batch in the same episode, or, once that episode is done, the first
     window of the next episode (``memory.carry_across_windows`` carries the bank along a row; ``HiMemWAM``).
@@ -212,14 +232,6 @@ class StreamBatches:
     def batches_per_epoch(self) -> int:
         return len(self._epoch_batches(self.epoch))
 
-    def __iter__(self):
-        while True:
-            batches = self._epoch_batches(self.epoch)
-            while self.offset < len(batches):
-                b = batches[self.offset]
-                self.offset += 1
-                yield b
-            self.epoch, self.offset = self.epoch + 1, 0
 
 
 def stack_views(ep, cameras, image_size: int | None = None) -> np.ndarray:

@@ -23,7 +23,7 @@ import math
 import os
 import random
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, default_collate
 
 from himem.config.train import TrainConfig
+from himem.data.sampler import EpochBatches
 from himem.train import checkpoint as ckpt
 from himem.train import resume as rs
 
@@ -63,7 +64,7 @@ def resolve_device(name: str) -> str:
 
 
 # ---- data order ------------------------------------------------------------------------------
-class ResumableBatches:
+class ResumableBatches(EpochBatches):
     """Endless seeded batches of indices: epoch e's order is a permutation seeded by (seed, e),
     sharded across ranks; the position (epoch, batch) is saved in checkpoints."""
 
@@ -97,14 +98,6 @@ class ResumableBatches:
             return [batches[o] for o in order]
         return [local[b * bs : (b + 1) * bs] for b in range(nb)]
 
-    def __iter__(self) -> Iterator[list[int]]:
-        while True:
-            batches = self._epoch_batches(self.epoch)
-            while self.offset < len(batches):
-                b = batches[self.offset]
-                self.offset += 1
-                yield b
-            self.epoch, self.offset = self.epoch + 1, 0
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
