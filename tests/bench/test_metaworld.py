@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "models"))
 from himem_standins import make_model, tiny_cfg
@@ -119,4 +118,3 @@ def test_in_the_metaworld_venv_collect_expert_and_a_served_policy(tmp_path):
     row = json.loads((tmp_path / "served" / "episodes.jsonl").read_text())
     assert 1 <= row["steps"] <= 30 and row["roundtrip_ms"] > 0 and row["infer_ms"] > 0
     assert Path(row["video"]).stat().st_size > 0
-    torch.set_num_threads(os.cpu_count() or 1)

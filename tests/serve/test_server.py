@@ -177,12 +177,10 @@ def test_pipelined_frames_do_not_pile_up_in_the_server():
         with connect(f"ws://127.0.0.1:{srv.port}", max_size=None) as ws:
             unpackb(ws.recv())
             frame = packb({**OBS, "instruction": "slow"})
-            sent = []
 
             def flood():
                 for _ in range(6):
                     ws.send(frame)
-                    sent.append(1)
 
             threading.Thread(target=flood, daemon=True).start()
             replies = [unpackb(ws.recv(timeout=15)) for _ in range(6)]

@@ -24,10 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from himem.envclients.metaworld import MT10
 from himem.errors import ConfigError, DataError
 
-MT10 = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
-        "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3")
 # What the stages must be told about Meta-World's Sawyer (docs/data.md "Training on it"): one camera, the gripper is
 # action dimension 3, the hand position is proprio 0..2, and the suite's colour-grounding warmup is off.
 METAWORLD_OVERRIDES = ["data.cameras={camera}", "memory.gripper_dims=3", "memory.position_dims=0,1,2",
@@ -135,7 +134,6 @@ def _summarise(log: Path, tasks: tuple[str, ...], episodes: int) -> dict[str, di
 
 
 def run(opts: MetaWorldOptions) -> Path:
-    import torch
 
     from himem.config import to_dict
     from himem.data.store import atomic_write_text
@@ -186,7 +184,6 @@ def run(opts: MetaWorldOptions) -> Path:
     results["step_seconds"] = p.step_seconds()
     atomic_write_text(out / "results.json", json.dumps(results, indent=2, default=str))
     report = write_report(out, results)
-    torch.set_num_threads(os.cpu_count() or 1)
     _say(f"report: {report}")
     return report
 
@@ -262,10 +259,14 @@ def _eval_served(opts: MetaWorldOptions, ckpt: str, out: Path, common: list[str]
     from himem.policies.himem_policy import HiMemPolicy
     from himem.serve.server import PolicyServer
 
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the client renders on the other core
-    policy = HiMemPolicy.from_pretrained(ckpt)
-    with PolicyServer(policy.new_session, metadata=policy.metadata(), port=0, max_workers=1) as srv:
-        _run_env(opts, ["eval", "--policy", f"ws://127.0.0.1:{srv.port}", "--out", str(out), *common])
+    try:
+        policy = HiMemPolicy.from_pretrained(ckpt)
+        with PolicyServer(policy.new_session, metadata=policy.metadata(), port=0, max_workers=1) as srv:
+            _run_env(opts, ["eval", "--policy", f"ws://127.0.0.1:{srv.port}", "--out", str(out), *common])
+    finally:
+        torch.set_num_threads(threads)
     return str(out / "episodes.jsonl")
 
 

@@ -34,6 +34,9 @@ from typing import Any
 
 import numpy as np
 
+# Offscreen rendering on the CPU, as himem.envs sets it: without it mujoco tries a display (GLFW) and fails headless.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 MT10 = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
         "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3")
 INSTRUCTIONS = {

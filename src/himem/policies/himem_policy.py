@@ -161,9 +161,9 @@ class HiMemPolicy:
             raise DataError(f"observation 'images': expected a dict camera -> (H, W, 3) uint8, got {type(obs['images']).__name__}")
         least = max(2, self.image_size // 4)
         for cam in self.cameras:
-            a = np.asarray(obs["images"].get(cam)) if cam in obs["images"] else None
-            if a is None:
+            if cam not in obs["images"]:
                 continue  # images_to_tensor names the missing camera
+            a = np.asarray(obs["images"][cam])
             if a.ndim != 3 or a.shape[-1] != 3 or a.dtype != np.uint8:
                 raise DataError(f"observation 'images[{cam!r}]': expected one (H, W, 3) uint8 frame, got shape {a.shape} "
                                 f"{a.dtype}; send one RGB frame per camera per step")
