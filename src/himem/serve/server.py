@@ -82,9 +82,13 @@ class _Served:
         return {"actions": np.asarray(self.policy.select_action(obs), np.float32)[None]}
 
     def reset(self, seed: int | None) -> None:
-        try:
+        import inspect
+
+        # the Policy protocol's reset takes the episode seed; a policy whose reset takes none is reset without it
+        # (decided from the signature: a TypeError raised inside reset is the policy's own and propagates)
+        if "seed" in inspect.signature(self.policy.reset).parameters:
             self.policy.reset(seed=seed)
-        except TypeError:
+        else:
             self.policy.reset()
 
 
