@@ -9,7 +9,13 @@ from himem import constants as C
 from himem.config import get_preset
 from himem.data.synthetic import make_synthetic_store
 from himem.errors import ConfigError
-from himem.quickstart.ablations import dense_labels, fixed_interval_labels, variant_config, variant_run
+from himem.quickstart.ablations import (
+    dense_labels,
+    expert_segment_labels,
+    fixed_interval_labels,
+    variant_config,
+    variant_run,
+)
 from himem.quickstart.report import results_table
 from himem.quickstart.run import QuickstartOptions, run_quickstart
 
@@ -28,7 +34,30 @@ def test_ablation_labels_and_configs(tmp_path):
     assert variant_run(tmp_path / "run", "no_stage2").name == "run_no_stage2"
 
 
-@pytest.mark.parametrize("variant", ["himem", "no_memory", "no_stage2", "dense_history"])
+def test_oracle_boundaries_are_the_expert_segment_starts(tmp_path):
+    import numpy as np
+
+    from himem.data.schema import Episode
+    from himem.data.store import EpisodeStore
+    from himem.errors import DataError
+
+    store = EpisodeStore.create(tmp_path / "s", cameras={"front": (8, 8)}, proprio_dim=2, action_dim=2)
+    seg = [0, 0, 0, 1, 1, 2, 2, 2, 3, 3]  # segments start at steps 3, 5, 8 (and 0)
+    ep = {"images": {"front": np.zeros((10, 8, 8, 3), np.uint8)}, "proprio": np.zeros((10, 2), np.float32),
+          "action": np.zeros((10, 2), np.float32)}
+    store.append(Episode(**ep, metadata={"segment": seg, "phase": [0] * 10}))
+    store.append(Episode(**ep))
+    rows = expert_segment_labels(store)[C.BOUNDARY]
+    assert rows.read(0, 0, 20).tolist() == [1, 0, 0, 1, 0, 1, 0, 0, 1]  # T-1 = 9 transitions, from the segments
+    assert rows.read(0, 4, 6).tolist() == [0, 1]
+    with pytest.raises(DataError, match=r"metadata\['segment'\].*himem collect"):
+        rows.read(1, 0, 9)
+    cfg = get_preset("tiny")
+    assert variant_config(cfg, "oracle_boundaries") == cfg  # the full model; only its write labels change
+    assert variant_run(tmp_path / "run", "oracle_boundaries").name == "run_oracle_boundaries"
+
+
+@pytest.mark.parametrize("variant", ["himem", "no_memory", "no_stage2", "dense_history", "oracle_boundaries"])
 def test_every_variant_keeps_the_conv_stem_cache_under_the_main_run(tmp_path, monkeypatch, variant):
     """dense_history trains under its own root but starts from the same Stage II encoder: it reads the main run's
     conv stem cache (RUN/cache) instead of redoing the pass."""

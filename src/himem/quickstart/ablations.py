@@ -15,6 +15,11 @@
   the additions below, plain BCE for the boundary head and the write gate, and L_ratio per sequence. It trains its own
   Stage II (the additions change what Stage II learns) on the main run's Stage I and latents, under
   ``RUN_paper_literal/``.
+- ``oracle_boundaries``: the full model with the memory's write labels (and the boundary head's targets) taken from
+  the scripted expert's segments (``Episode.metadata["segment"]``, a new segment at every expert primitive) instead
+  of the discovered skill boundaries; everything else, the Stage II init and its skill latents included, is the main
+  run's. An upper bound on what the memory gains from better boundaries; it needs demonstrations recorded by
+  ``himem collect``. Trained under ``RUN_oracle_boundaries/``.
 - ``minus_<addition>``: the full model with one of our additions to the paper removed (``ADDITIONS``), so that a
   reader can credit the paper and the additions separately. Those that change Stage II train their own, as
   ``paper_literal`` does; the others are Stage III variants of the main run's Stage II.
@@ -29,6 +34,7 @@ import numpy as np
 from himem import constants as C
 from himem.config import HiMemConfig, apply_overrides
 from himem.data.store import EpisodeStore
+from himem.errors import DataError
 
 # Our additions to the paper's method, each as the overrides that remove it and whether removing it changes Stage II.
 ADDITIONS: dict[str, tuple[list[str], bool]] = {
@@ -72,12 +78,44 @@ def fixed_interval_labels(store: EpisodeStore, every: int, skill_dim: int) -> di
     }
 
 
+def expert_segment_labels(store: EpisodeStore) -> dict:
+    """{BOUNDARY: 1 at t = 0 and wherever the expert's segment changes}, over each episode's T-1 transitions."""
+
+    def rows(i: int) -> np.ndarray:
+        meta = store.info(i).metadata
+        seg = meta.get("segment", meta.get("phase"))
+        if seg is None:
+            raise DataError(f"episode {i} of {store.root}: oracle_boundaries needs metadata['segment'] (the scripted "
+                            f"expert's segments, which `himem collect` records); this store has none: use another variant")
+        seg = np.asarray(seg)
+        T = store.info(i).length
+        b = np.zeros(T - 1, np.float32)
+        b[0] = 1.0
+        b[1:][seg[1 : T - 1] != seg[: T - 2]] = 1.0
+        return b
+
+    return {C.BOUNDARY: _EpisodeRows(rows)}
+
+
+class _EpisodeRows:
+    """A PerStepSource over per-episode rows computed by ``fn(episode_index) -> (T-1, ...)`` array."""
+
+    def __init__(self, fn):
+        self.fn, self._cache = fn, {}
+
+    def read(self, episode_index: int, start: int, stop: int) -> np.ndarray:
+        rows = self._cache.get(episode_index)
+        if rows is None:
+            rows = self._cache[episode_index] = self.fn(episode_index)
+        return rows[start:stop]
+
+
 def dense_labels(store: EpisodeStore) -> dict:
     return {C.BOUNDARY: _Rows(store, lambda T: np.ones(T - 1, np.float32))}
 
 
 def variant_config(cfg: HiMemConfig, variant: str) -> HiMemConfig:
-    if variant == "himem":
+    if variant in ("himem", "oracle_boundaries"):
         return cfg
     if variant == "no_memory":
         return apply_overrides(cfg, ["memory.enabled=false"])
@@ -126,11 +164,14 @@ def train_variant(cfg: HiMemConfig, run: Path, variant: str, progress: bool = Tr
     sources = stage3.default_sources(cfg, run, store)  # Z^l of Stage I (+ Stage II labels, replaced below)
     if variant == "no_stage2":
         sources.update(fixed_interval_labels(store, cfg.data.chunk, cfg.skills.skill_dim))
+    elif variant == "oracle_boundaries":
+        sources.update(expert_segment_labels(store))  # Z^l and the Stage II skill latents stay; only the boundaries change
     else:
         sources.update(dense_labels(store))
     vrun = variant_run(run, variant)
     vrun.mkdir(parents=True, exist_ok=True)
-    if variant == "dense_history":
+    if variant in ("dense_history", "oracle_boundaries"):
         _share(run, vrun, ("stage2",))  # same Stage II init
-    # the main run's conv stem cache: dense_history starts from the same Stage II encoder (no_stage2 has no frozen stages)
+    # the main run's conv stem cache: dense_history and oracle_boundaries start from the same Stage II encoder (no_stage2
+    # has no frozen stages)
     return stage3.train(vcfg, vrun, resume=True, progress=progress, sources=sources, cache_dir=run / "cache")

@@ -15,6 +15,7 @@ METHOD_NAMES = {
     "no_stage2": "w/o Stage II",
     "dense_history": "dense history",
     "paper_literal": "paper-literal",
+    "oracle_boundaries": "expert boundaries (oracle)",
     "minus_subgoal": "- L_sub",
     "minus_chunk_discount": "- chunk discount",
     "minus_palette": "- palette queries + grounding",
