@@ -456,3 +456,59 @@ def test_a_run_recorded_in_the_old_config_layout_resumes(tmp_path):
     Pipeline(QuickstartOptions(out=out)).check_same_experiment()
     with pytest.raises(ConfigError, match=r"config.finetune.chunk_discount: 0.2 -> 0.5"):
         Pipeline(QuickstartOptions(out=out, overrides=["finetune.chunk_discount=0.5"])).check_same_experiment()
+
+
+def test_seed_summary_and_table():
+    from himem.quickstart.report import seeds_table
+    from himem.quickstart.run import seed_summary
+
+    def res(a, b, c):
+        return {"tasks": {"t1": {"memory": "M1", "success": {"himem": a, "no_memory": 0.1},
+                                 "cue_swap": {"himem": {"mean_success": a}, "no_memory": {"mean_success": 0.2}}},
+                          "t2": {"memory": "M1", "success": {"himem": b, "no_memory": 0.3}},
+                          "t3": {"memory": "markov", "success": {"himem": c, "no_memory": c}}}}
+
+    s = seed_summary([res(0.9, 0.7, 1.0), res(0.8, 0.5, 0.9), res(1.0, 0.6, 0.8)])
+    assert s["n"] == 3
+    assert s["tasks"]["t1"]["success"]["himem"] == {"per_seed": [0.9, 0.8, 1.0], "mean": pytest.approx(0.9),
+                                                     "min": 0.8, "max": 1.0}
+    assert s["tasks"]["t1"]["cue_swap"]["no_memory"]["mean"] == pytest.approx(0.2) and s["tasks"]["t2"]["cue_swap"] == {}
+    m1 = s["means"]["M1"]["himem"]  # per seed the mean over M1 tasks (0.8, 0.65, 0.8), then over seeds
+    assert m1["per_seed"] == pytest.approx([0.8, 0.65, 0.8]) and m1["min"] == pytest.approx(0.65)
+    text = seeds_table({"seeds": s})
+    assert "| t1 | M1 | 90% [80-100] | 10% [10-10] |" in text and "| *mean M1* | M1 | **75%** [65-80]" in text
+    assert seeds_table({"tasks": {}}) == ""
+
+
+def test_seeds_option_validates():
+    with pytest.raises(ConfigError, match="--seeds must be >= 1"):
+        QuickstartOptions(out="x", seeds=0)
+    with pytest.raises(ConfigError, match="drop the seed=... override"):
+        QuickstartOptions(out="x", seeds=2, overrides=["seed=3"])
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_tiny_quickstart_over_two_seeds(tmp_path):
+    """--seeds 2: seed 1 trains every stage again with config seed 1 on the main run's demonstrations and flow (linked,
+    not recollected), and the report gives the mean and range over the two."""
+    opts = QuickstartOptions(out=tmp_path / "qs", preset="tiny", tasks=("observe_and_pick_up",), episodes=2,
+                             eval_episodes=1, videos=0, workers=1, parallel_variants=1, progress=False,
+                             cue_swap_layouts=1, seeds=2, task_scale={})
+    report = run_quickstart(opts)
+    res = json.loads((tmp_path / "qs" / "results.json").read_text())
+    seed1 = tmp_path / "qs" / "seeds" / "1"
+    r1 = json.loads((seed1 / "results.json").read_text())
+    assert res["config"]["seed"] == 0 and r1["config"]["seed"] == 1
+    assert (seed1 / "data").is_symlink() and (seed1 / "run" / "flow").is_symlink()
+    assert (seed1 / "run" / "stage1").is_dir() and not (seed1 / "run" / "stage1").is_symlink()  # trained again
+    from himem.data.store import EpisodeStore
+
+    assert len(EpisodeStore(tmp_path / "qs" / "data").episode_indices()) == 2  # not recollected for seed 1
+    st = res["seeds"]["tasks"]["observe_and_pick_up"]["success"]["himem"]
+    assert st["per_seed"] == [res["tasks"]["observe_and_pick_up"]["success"]["himem"],
+                              r1["tasks"]["observe_and_pick_up"]["success"]["himem"]]
+    assert res["seeds"]["n"] == 2 and "## Over 2 training seeds" in report.read_text()
+    # a second invocation resumes every seed: nothing is retrained, the summary is the same
+    run_quickstart(opts)
+    assert json.loads((tmp_path / "qs" / "results.json").read_text())["seeds"] == res["seeds"]

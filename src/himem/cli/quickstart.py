@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
     p.add_argument("--parallel-variants", type=int, default=2,
                    help="Stage III variants trained at once, each in its own process (1 = one after the other)")
+    p.add_argument("--seeds", type=int, default=1,
+                   help="training seeds (config seed 0..N-1) on the same demonstrations and evaluation seeds; seed k > 0 "
+                        "runs under OUT/seeds/<k>, and the report gives each figure's mean and range (default 1: one seed)")
     p.add_argument("--full", action="store_true",
                    help="every single-arm task and every ablation, 100 evaluation episodes, training steps scaled by the "
                         "number of tasks over the default's (--budget-scale); hours on a CPU")
@@ -96,7 +99,7 @@ def main(args: argparse.Namespace) -> int:
     opts = QuickstartOptions(
         out=Path(args.out), preset=args.preset, tasks=tasks, variants=variants, videos=args.videos, workers=args.workers,
         parallel_variants=args.parallel_variants, budget_scale=scale,
-        cue_swap_layouts=args.cue_swap_layouts,
+        cue_swap_layouts=args.cue_swap_layouts, seeds=args.seeds,
         overrides=list(args.overrides) + list(getattr(args, "extra_overrides", [])), **counts,
     )
     # lazy: `himem quickstart --help` builds its parser without torch, numpy or the suite (cli/main.py)

@@ -84,6 +84,32 @@ def results_table(results: dict[str, Any], names: dict[str, str] | None = None) 
     return "\n".join(rows)
 
 
+def seeds_table(results: dict[str, Any], names: dict[str, str] | None = None) -> str:
+    """Markdown table over training seeds (results["seeds"], ``himem quickstart --seeds N``): per task and method the
+    mean success and, in brackets, the lowest and highest seed; then the means per memory type. "" with one seed."""
+    seeds = results.get("seeds")
+    if not seeds:
+        return ""
+    names = {**METHOD_NAMES, **(names or {})}
+    methods: list[str] = []
+    for t in seeds["tasks"].values():
+        methods += [m for m in t["success"] if m not in methods]
+
+    def cell(st: dict | None, bold: bool = False) -> str:
+        if st is None:
+            return "-"
+        mean = f"{100 * st['mean']:.0f}%"
+        return (f"**{mean}**" if bold else mean) + f" [{100 * st['min']:.0f}-{100 * st['max']:.0f}]"
+
+    out = [f"| task | memory | {' | '.join(names.get(m, m) for m in methods)} |", "|---|---|" + "---|" * len(methods)]
+    for name, t in seeds["tasks"].items():
+        out.append(f"| {name} | {t['memory']} | " + " | ".join(cell(t["success"].get(m)) for m in methods) + " |")
+    for g in ("M1", "Mn", "markov"):
+        if g in seeds["means"]:
+            out.append(f"| *mean {g}* | {g} | " + " | ".join(cell(seeds["means"][g].get(m), True) for m in methods) + " |")
+    return "\n".join(out)
+
+
 def cue_swap_table(results: dict[str, Any], names: dict[str, str] | None = None) -> str:
     """Markdown table of the cue-swap test (``himem.eval.cue_swap``), or "" when none was run."""
     names = {**METHOD_NAMES, **(names or {})}
@@ -165,6 +191,12 @@ def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[s
     lines += [f"Wall time: {results['wall_seconds'] / 60:.1f} min. Config preset: `{results['config'].get('preset', '?')}`.", ""]
     lines += [training_steps_line(results), ""]
     lines += ["## Closed-loop success", "", results_table(results), "", f"![success per task and method]({plot.relative_to(out_dir)})", ""]
+    st = seeds_table(results)
+    if st:
+        lines += [f"## Over {results['seeds']['n']} training seeds", "",
+                  ("Each seed is the whole training (Stage I to III) with config seed k, on the same demonstrations and "
+                   "evaluation seeds; the table above is seed 0. Cells: mean success over the seeds [lowest-highest "
+                   "seed]; a memory type's mean is taken per seed, then over seeds."), "", st, ""]
     adds = additions_table(results)
     if adds:
         lines += ["## The paper's method and our additions", "",

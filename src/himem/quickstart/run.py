@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing import parent_process as mp_parent_process
 from pathlib import Path
 from typing import Any
@@ -62,6 +62,8 @@ class QuickstartOptions:
     budget_scale: float = 1.0  # multiplies the preset's optimizer steps (himem.config.BUDGET_STEPS: every stage, the grounding
     #                            and the teacher-forced warmups) before `overrides`, which win; --full sets it to the number
     #                            of tasks over the default's 4, so that every task gets the updates it gets in the default run
+    seeds: int = 1  # training seeds: config seed 0..seeds-1, each a whole training (Stage I to III) on the same
+    #                 demonstrations, flow and evaluation seeds; seed k > 0 runs under out/seeds/<k>
     progress: bool = True
 
     def __post_init__(self):
@@ -76,6 +78,10 @@ class QuickstartOptions:
             raise ConfigError(f"--budget-scale must be > 0 (a multiple of the preset's training steps), got {self.budget_scale}")
         if self.parallel_variants < 1:
             raise ConfigError(f"--parallel-variants must be >= 1, got {self.parallel_variants}")
+        if self.seeds < 1:
+            raise ConfigError(f"--seeds must be >= 1 (training seeds 0..N-1), got {self.seeds}")
+        if any(o.split("=", 1)[0].strip() == "seed" for o in self.overrides) and self.seeds > 1:
+            raise ConfigError("--seeds sets the config seed of each run (0..N-1); drop the seed=... override, or use --seeds 1")
         if self.episodes < 2 or self.eval_episodes < 1:
             raise ConfigError(f"--episodes must be >= 2 and --eval-episodes >= 1, got {self.episodes}, {self.eval_episodes}")
         for t, n in self.task_episodes.items():
@@ -391,8 +397,72 @@ def _units_job(opts: QuickstartOptions, units: list) -> dict[str, float]:
     return p.timings
 
 
+def seed_options(opts: QuickstartOptions, k: int) -> QuickstartOptions:
+    """Seed k's run: the same experiment with config ``seed=k``, under ``out/seeds/<k>``, without videos."""
+    return replace(opts, out=Path(opts.out) / "seeds" / str(k), seeds=1, videos=0, overrides=[*opts.overrides, f"seed={k}"])
+
+
+def link_shared_inputs(main_out: Path, seed_out: Path, tasks: tuple[str, ...]) -> None:
+    """Seed runs train on the main run's demonstrations and optical flow (both independent of the training seed):
+    link them into the seed's directory and mark those steps done there."""
+    main_out, seed_out = Path(main_out).resolve(), Path(seed_out)
+    (seed_out / ".done").mkdir(parents=True, exist_ok=True)
+    (seed_out / "run").mkdir(parents=True, exist_ok=True)
+    for src, dst in ((main_out / "data", seed_out / "data"), (main_out / "run" / "flow", seed_out / "run" / "flow")):
+        if not dst.exists():
+            dst.symlink_to(src, target_is_directory=True)
+    for name in (*(f"collect_{t}" for t in tasks), "flow"):
+        marker = seed_out / ".done" / name
+        if not marker.exists():
+            atomic_write_text(marker, (main_out / ".done" / name).read_text())
+
+
+def seed_summary(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
+    """{"n", "tasks": {task: {variant: {"per_seed", "mean", "min", "max"}}}, "means": {memory type: {variant: ...}}}
+    over the seeds' results.json (success rates and, for memory tasks, the cue swap's mean success)."""
+
+    def stats(v: list[float]) -> dict[str, Any]:
+        return {"per_seed": v, "mean": sum(v) / len(v), "min": min(v), "max": max(v)}
+
+    first = per_seed[0]["tasks"]
+    tasks: dict[str, Any] = {}
+    groups: dict[str, dict[str, list[list[float]]]] = {}
+    for task, t in first.items():
+        out: dict[str, Any] = {"memory": t["memory"], "success": {}, "cue_swap": {}}
+        for v in t["success"]:
+            vals = [r["tasks"][task]["success"][v] for r in per_seed]
+            out["success"][v] = stats(vals)
+            groups.setdefault(t["memory"], {}).setdefault(v, []).append(vals)
+            if "cue_swap" in t and v in t["cue_swap"]:
+                out["cue_swap"][v] = stats([r["tasks"][task]["cue_swap"][v]["mean_success"] for r in per_seed])
+        tasks[task] = out
+    means = {g: {v: stats([sum(col) / len(col) for col in zip(*rows)]) for v, rows in per_v.items()}
+             for g, per_v in groups.items()}
+    return {"n": len(per_seed), "tasks": tasks, "means": means}
+
+
 def run_quickstart(opts: QuickstartOptions) -> Path:
-    """Run every step (skipping finished ones); returns the report path."""
+    """Run every step (skipping finished ones) of every seed; returns the report path."""
+    report, results, media, notes = _run_one(opts)
+    if opts.seeds == 1:
+        return report
+    per_seed = [results]
+    for k in range(1, opts.seeds):
+        sub = seed_options(opts, k)
+        link_shared_inputs(Path(opts.out), Path(sub.out), opts.tasks)
+        _say(f"seed {k} of {opts.seeds - 1}: {sub.out}")
+        per_seed.append(_run_one(sub)[1])
+    results["seeds"] = seed_summary(per_seed)
+    results["wall_seconds_all_seeds"] = sum(r["wall_seconds"] for r in per_seed)
+    notes = [*notes, (f"Training seeds 0..{opts.seeds - 1}: the seed table gives each figure's mean and range over them; "
+                      f"seed k > 0 is under seeds/<k>/ (its own report.md).")]
+    report = write_report(Path(opts.out), results, media, notes)
+    _say(f"report: {report}")
+    return report
+
+
+def _run_one(opts: QuickstartOptions) -> tuple[Path, dict[str, Any], dict[str, list[str]], list[str]]:
+    """One training seed's run, every step (skipping finished ones): (report, results, media, notes)."""
     # lazy: the suite needs the sim extra; `himem bench metaworld` builds a Pipeline without it
     from himem.envs import TASKS
 
@@ -432,7 +502,7 @@ def run_quickstart(opts: QuickstartOptions) -> Path:
     p.record_wall()
     report = write_report(p.out, results, media, notes)
     _say(f"report: {report}")
-    return report
+    return report, results, media, notes
 
 
 def _memory_timelines(p: Pipeline, evals: dict) -> list[str]:
