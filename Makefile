@@ -12,7 +12,7 @@ APT_PACKAGES := make python3-venv libegl1 libgl1-mesa-dri libopengl0
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv system-deps install install-test quickstart test test-lerobot test-fast lint env-metaworld bench-metaworld env-libero test-libero env-lerobot bench-peers lerobot-smoke
+.PHONY: venv system-deps install install-test quickstart test test-lerobot test-fast lint env-metaworld bench-metaworld env-libero test-libero bench-libero env-lerobot bench-peers lerobot-smoke
 
 venv:
 	@if [ "$(PY)" = "$(VENV)/bin/python" ] && [ ! -x "$(PY)" ]; then python3 -m venv $(VENV); fi
@@ -75,6 +75,10 @@ env-libero:
 # policy, one scripted-expert demonstration)
 test-libero: install-test env-libero
 	$(PY) -m pytest -q -m libero tests/bench/test_libero.py tests/bench/test_libero_experts.py tests/data/test_hdf5.py
+
+# LIBERO-Object and LIBERO-Spatial end to end from scripted demonstrations (docs/libero.md); re-run after a kill to resume
+bench-libero: install env-libero
+	$(PY) -m himem.cli.main bench libero --out runs/libero
 
 # LeRobot 0.6.1 in its own Python 3.12 venv (it needs Python >= 3.12, torch < 2.12, numpy < 2.3): LeRobot's own
 # dataset reader, lerobot-train and a policy server around its checkpoints (envs/lerobot; docs/peers.md). PY312 is

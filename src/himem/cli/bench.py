@@ -1,6 +1,7 @@
-"""``himem bench metaworld|peers``: a benchmark end to end, resumable.
+"""``himem bench metaworld|libero|peers``: a benchmark end to end, resumable.
 
     himem bench metaworld --out DIR                         # Meta-World MT10 from its own environment
+    himem bench libero --out DIR                            # LIBERO-Object and -Spatial from scripted demonstrations
     himem bench peers --quickstart QDIR --out DIR           # LeRobot's ACT and Diffusion Policy beside a quickstart run
 """
 
@@ -30,6 +31,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     mw.add_argument("--env-python", default=".venv-metaworld/bin/python", help="python of the benchmark's venv")
     mw.add_argument("--budget-scale", type=float, default=1.0, help="multiply every stage's training steps")
     mw.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
+
+    li = sub.add_parser("libero", help="LIBERO-Object and LIBERO-Spatial: scripted-expert demonstrations, every stage and "
+                                       "the served evaluation under LIBERO's protocol, from its own environment "
+                                       "(make env-libero)")
+    li.add_argument("--out", default="runs/libero", help="output directory (re-run the same command to resume)")
+    li.add_argument("--suites", default="libero_object,libero_spatial", help="comma list of libero_object, libero_spatial")
+    li.add_argument("--tasks", default="all", help="'all' or a comma list of task indices 0-9, the same in every suite")
+    li.add_argument("--episodes", type=int, default=20, help="scripted-expert demonstrations per task")
+    li.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per task and policy (protocol: 50)")
+    li.add_argument("--size", type=int, default=32, help="frame side (px) of both cameras = data.image_size")
+    li.add_argument("--noise", type=float, default=0.2, help="execution noise of the demonstrations (action units)")
+    li.add_argument("--settle", type=int, default=10, help="demonstration steps recorded past the first success")
+    li.add_argument("--videos", type=int, default=2, help="mp4s per task and trained policy")
+    li.add_argument("--max-steps", type=int, default=None, help="end evaluation episodes sooner than the suite's limit (tests)")
+    li.add_argument("--preset", default="quickstart", help="config preset of every stage")
+    li.add_argument("--variants", default="himem,no_memory", help="comma list of himem, no_memory, no_stage2")
+    li.add_argument("--env-python", default=".venv-libero/bin/python", help="python of the LIBERO venv")
+    li.add_argument("--eval-workers", type=int, default=1, help="env processes per evaluation client (its --workers)")
+    li.add_argument("--eval-parallel", type=int, default=2, help="evaluations (policy x suite) and collections at once")
+    li.add_argument("--budget-scale", type=float, default=1.0, help="multiply every stage's training steps")
+    li.add_argument("--publish", action="store_true",
+                    help="copy the results to benchmarks/results/libero.json and <suite>.json")
+    li.add_argument("--no-progress", action="store_true", help="no progress output")
+    li.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
 
     pe = sub.add_parser("peers", help="LeRobot's ACT and Diffusion Policy trained by lerobot-train on a finished "
                                       "quickstart's demonstrations at himem's training time (and multiples), evaluated "
@@ -63,6 +88,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     if args.benchmark == "peers":
         return _peers(args)
+    if args.benchmark == "libero":
+        return _libero(args)
     # lazy: `himem bench --help` builds its parser without numpy or torch (cli/main.py)
     from himem.bench.metaworld import MT10, MetaWorldOptions, run
 
@@ -71,6 +98,28 @@ def main(args: argparse.Namespace) -> int:
                             camera=args.camera, size=args.size, videos=args.videos, env_python=args.env_python,
                             settle=args.settle, budget_scale=args.budget_scale,
                             overrides=[*args.overrides, *getattr(args, "extra_overrides", [])])
+    print(run(opts).read_text())
+    return 0
+
+
+def _libero(args: argparse.Namespace) -> int:
+    # lazy: `himem bench --help` builds its parser without numpy or torch (cli/main.py)
+    from himem.bench.libero import TASKS_PER_SUITE, LiberoOptions, run
+
+    if args.tasks.strip() == "all":
+        tasks = tuple(range(TASKS_PER_SUITE))
+    else:
+        try:
+            tasks = tuple(int(t) for t in args.tasks.split(",") if t.strip())
+        except ValueError:
+            raise ConfigError(f"--tasks {args.tasks!r}: expected 'all' or a comma list of task indices, e.g. 0,3") from None
+    opts = LiberoOptions(out=Path(args.out), suites=tuple(s.strip() for s in args.suites.split(",") if s.strip()),
+                         tasks=tasks, episodes=args.episodes, eval_episodes=args.eval_episodes, size=args.size,
+                         noise=args.noise, settle=args.settle, videos=args.videos, max_steps=args.max_steps,
+                         preset=args.preset, variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()),
+                         env_python=args.env_python, eval_workers=args.eval_workers, eval_parallel=args.eval_parallel,
+                         budget_scale=args.budget_scale, overrides=[*args.overrides, *getattr(args, "extra_overrides", [])],
+                         publish=args.publish, progress=not args.no_progress)
     print(run(opts).read_text())
     return 0
 
