@@ -72,9 +72,10 @@ env-libero:
 	.venv-libero/bin/python -m pip install -q --no-deps -e .
 
 # The LIBERO tests on their own (CI's LIBERO step): builds .venv-libero, then runs the tests marked libero (a served
-# policy, one scripted-expert demonstration)
+# policy, one scripted-expert demonstration, a tiny himem bench libero and its resume)
 test-libero: install-test env-libero
-	$(PY) -m pytest -q -m libero tests/bench/test_libero.py tests/bench/test_libero_experts.py tests/data/test_hdf5.py
+	$(PY) -m pytest -q -m libero tests/bench/test_libero.py tests/bench/test_libero_experts.py tests/bench/test_libero_bench.py \
+		tests/data/test_hdf5.py
 
 # LIBERO-Object and LIBERO-Spatial end to end from scripted demonstrations (docs/libero.md); re-run after a kill to resume
 bench-libero: install env-libero
