@@ -164,7 +164,7 @@ class LiberoOptions:
     eval_parallel: int = 2  # evaluations (policy x suite) and collections (suites) run at once
     budget_scale: float = 1.0  # multiplies every stage's training steps (QuickstartOptions.budget_scale)
     overrides: list[str] = field(default_factory=list)  # config overrides for every stage, after LIBERO_OVERRIDES
-    publish: bool = False  # copy the results to benchmarks/results/libero.json and libero_<suite>.json
+    publish: bool = False  # copy the results to benchmarks/results/libero.json and <suite>.json (libero_object.json)
     progress: bool = True
 
     def __post_init__(self):
