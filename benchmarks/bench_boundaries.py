@@ -17,7 +17,10 @@ one to one (``himem.models.skills.boundary_f1``). Per task and tolerance it repo
 - ``latent_change``: the same number of boundaries per episode at the largest steps of ||Z^l_t - Z^l_{t-1}|| (peaks,
   no two adjacent): what a change detector on the chunker's input scores without any training;
 - ``at_expert_rate``: chance and the latent-change detector with as many boundaries as the expert has, which
-  separates the rate from the placement.
+  separates the rate from the placement;
+- ``recall_by_transition`` (all tasks pooled, at the largest tolerance): for each kind of expert boundary
+  (``phase_names[before] -> phase_names[after]``, e.g. ``observe -> wait``), how many there are and the share the
+  chunker and the latent-change detector find, which says which boundaries the input shows at all.
 
 Prints a table per tolerance and writes JSON (default benchmarks/results/boundaries.json) with the run's config.
 """
@@ -68,6 +71,27 @@ def change_peaks(z: np.ndarray, k: int) -> list[int]:
     return sorted(out)
 
 
+def matched_true(pred: list[int], true: list[int], tol: int) -> set[int]:
+    """The expert boundaries that ``boundary_f1``'s one-to-one greedy matching (by distance) pairs with a prediction."""
+    pairs = sorted((abs(p - t), i, j) for i, p in enumerate(pred) for j, t in enumerate(true) if abs(p - t) <= tol)
+    used_p, used_t = set(), set()
+    for _, i, j in pairs:
+        if i not in used_p and j not in used_t:
+            used_p.add(i)
+            used_t.add(j)
+    return {true[j] for j in used_t}
+
+
+def transition_name(meta: dict, t: int) -> str:
+    names = meta.get("phase_names")
+    phase = meta.get("phase")
+    if phase is None or t >= len(phase):
+        return "?"
+    a, b = int(phase[t - 1]), int(phase[t])
+    name = (lambda k: names[k] if names and 0 <= k < len(names) else str(k))
+    return f"{name(a)} -> {name(b)}"
+
+
 def evaluate(run: Path, store: EpisodeStore, tols: list[int], draws: int, seed: int = 0) -> dict:
     labels = SkillLabelSource(run / "skills")
     labels.check(store)
@@ -75,6 +99,8 @@ def evaluate(run: Path, store: EpisodeStore, tols: list[int], draws: int, seed: 
     latents.check(store)
     rng = np.random.default_rng(seed)
     rows: dict[str, dict[str, list]] = {}
+    by_kind: dict[str, list[int]] = {}  # expert transition -> [count, found by the chunker, found by latent change]
+    tmax = max(tols)
     for i in store.episode_indices():
         info = store.info(i)
         d = labels.episode(i)
@@ -86,6 +112,12 @@ def evaluate(run: Path, store: EpisodeStore, tols: list[int], draws: int, seed: 
         z = latents.episode(i)[:n]
         r = rows.setdefault(info.task, {"n": [], "pred": [], "true": []})
         r["n"].append(n), r["pred"].append(len(pred)), r["true"].append(len(true))
+        hit_c, hit_l = matched_true(pred, true, tmax), matched_true(change_peaks(z, len(pred)), true, tmax)
+        for t in true:
+            k = by_kind.setdefault(transition_name(info.metadata, t), [0, 0, 0])
+            k[0] += 1
+            k[1] += t in hit_c
+            k[2] += t in hit_l
         for tol in tols:
             p, rc, f = boundary_f1(pred, true, tol)
             vals = {"f1": f, "precision": p, "recall": rc,
@@ -109,7 +141,15 @@ def evaluate(run: Path, store: EpisodeStore, tols: list[int], draws: int, seed: 
             m["margin"] = m["f1"] - m["chance"]
             t[f"tol{tol}"] = m
         out[task] = t
-    return out
+    kinds = {k: {"count": n, "chunker_recall": c / n, "latent_change_recall": lc / n, "tolerance": tmax}
+             for k, (n, c, lc) in sorted(by_kind.items(), key=lambda kv: -kv[1][0])}
+    return {"tasks": out, "recall_by_transition": kinds}
+
+
+def transition_table(kinds: dict) -> str:
+    lines = ["| expert boundary | count | chunker recall | latent-change recall |", "|---|---:|---:|---:|"]
+    lines += [f"| {k} | {v['count']} | {v['chunker_recall']:.2f} | {v['latent_change_recall']:.2f} |" for k, v in kinds.items()]
+    return "\n".join(lines)
 
 
 def table(res: dict, tol: int) -> str:
@@ -134,14 +174,16 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     run, store = Path(a.run), EpisodeStore(a.store)
     tols = [int(x) for x in a.tol.split(",")]
-    res = evaluate(run, store, tols, a.draws, a.seed)
+    both = evaluate(run, store, tols, a.draws, a.seed)
+    res, kinds = both["tasks"], both["recall_by_transition"]
     for tol in tols:
         print(table(res, tol), end="\n\n")
+    print(f"recall by expert boundary, +-{max(tols)} steps, all tasks\n{transition_table(kinds)}\n")
     cfg_path = run / "stage2" / "config.json"
     if not cfg_path.exists():
         cands = sorted((run / "stage2").glob("**/config.json"))
         cfg_path = cands[-1] if cands else None
-    doc = {"tasks": res, "tolerances": tols, "draws": a.draws, "seed": a.seed, "run": str(run), "store": str(store.root),
+    doc = {"tasks": res, "recall_by_transition": kinds, "tolerances": tols, "draws": a.draws, "seed": a.seed, "run": str(run), "store": str(store.root),
            "store_fingerprint": store.fingerprint(),
            "config": json.loads(cfg_path.read_text()) if cfg_path else None,
            "skills_manifest": json.loads((run / "skills" / "manifest.json").read_text()),

@@ -65,8 +65,12 @@ def _run(tmp_path: Path, shift: int) -> tuple[Path, EpisodeStore]:
 
 def test_exact_and_shifted_boundaries_score_as_they_should(tmp_path):
     run, store = _run(tmp_path, shift=2)
-    res = B.evaluate(run, store, tols=[1, 3], draws=20)
+    both = B.evaluate(run, store, tols=[1, 3], draws=20)
+    res = both["tasks"]
     a, b = res["a"], res["b"]
+    kinds = both["recall_by_transition"]  # phases 0 -> 1 -> 2 -> 3, each boundary found by both (within +-3)
+    assert {k: v["count"] for k, v in kinds.items()} == {"0 -> 1": 3, "1 -> 2": 3, "2 -> 3": 3}
+    assert all(v["chunker_recall"] == 1.0 and v["latent_change_recall"] == 1.0 for v in kinds.values())
     assert a["episodes"] == 2 and b["episodes"] == 1
     assert b["tol1"]["f1"] == pytest.approx(1.0) and b["tol3"]["f1"] == pytest.approx(1.0)
     assert a["tol1"]["f1"] == pytest.approx(0.0)  # 2 steps off: outside +-1
@@ -104,3 +108,9 @@ def test_a_store_without_expert_segments_is_refused(tmp_path):
         store.info(i).metadata.clear()
     with pytest.raises(SystemExit, match="metadata"):
         B.evaluate(run, store, tols=[3], draws=2)
+
+
+def test_matched_true_follows_the_one_to_one_matching():
+    assert B.matched_true([5], [4, 6], tol=1) == {4}  # one prediction pairs with one boundary (the first nearest)
+    assert B.matched_true([4, 9], [4, 6], tol=1) == {4}
+    assert B.matched_true([], [4], tol=3) == set()
