@@ -40,3 +40,13 @@ def test_every_make_target_in_the_readme_exists():
 def test_relative_links_resolve():
     for target in re.findall(r"\]\(((?!https?://|#)[^)#\s]+)(?:#[^)]*)?\)", README):
         assert (ROOT / target).exists(), f"README links to {target}, which does not exist"
+
+
+def test_design_layout_names_every_top_level_module():
+    """docs/design.md's layout lists every package and module directly under src/himem/."""
+    layout = (ROOT / "docs" / "design.md").read_text().split("## Layout", 1)[1].split("\n## ", 1)[0]
+    src = ROOT / "src" / "himem"
+    entries = [p.name + ("/" if p.is_dir() else "") for p in src.iterdir()
+               if p.name != "__init__.py" and not p.name.startswith("__") and (p.is_dir() or p.suffix == ".py")]
+    missing = [e for e in entries if not re.search(rf"^\s+{re.escape(e)}\s", layout, re.MULTILINE)]
+    assert not missing, f"docs/design.md's layout does not list src/himem/{missing[0]}"
