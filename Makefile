@@ -12,7 +12,7 @@ APT_PACKAGES := make python3-venv libegl1 libgl1-mesa-dri libopengl0
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv system-deps install install-test quickstart test test-lerobot test-fast lint env-metaworld bench-metaworld env-libero test-libero env-lerobot bench-peers lerobot-smoke
+.PHONY: venv system-deps install install-test quickstart test test-lerobot test-fast lint env-metaworld bench-metaworld env-libero test-libero env-lerobot env-lerobot-lingbot bench-peers lerobot-smoke
 
 venv:
 	@if [ "$(PY)" = "$(VENV)/bin/python" ] && [ ! -x "$(PY)" ]; then python3 -m venv $(VENV); fi
@@ -90,6 +90,11 @@ env-lerobot:
 	@[ -x .venv-lerobot/bin/python ] || "$(PY312)" -m venv .venv-lerobot
 	.venv-lerobot/bin/python -m pip install -q -r envs/lerobot/requirements.txt
 	.venv-lerobot/bin/python -m pip install -q --no-deps -e .
+
+# LeRobot's LingBot-VA extra into .venv-lerobot (transformers for its UMT5 text encoder and T5 tokenizer; diffusers and
+# accelerate are there already): envs/lerobot/requirements-lingbot.txt, docs/peers.md "LingBot-VA"
+env-lerobot-lingbot: env-lerobot
+	.venv-lerobot/bin/python -m pip install -q -r envs/lerobot/requirements-lingbot.txt
 
 # ACT and Diffusion Policy by lerobot-train on a finished quickstart's demonstrations, at himem's training time and 4x,
 # evaluated by ours beside himem (docs/peers.md); re-run after a kill to resume. PEERS_FLAGS: more options (--publish).
