@@ -10,8 +10,8 @@ with himem's own client (``himem.serve.client.PolicyClient``, the one ``himem ev
 - **reset empties LeRobot's queues**: a second episode after ``reset(seed=0)`` replays the first exactly (the run
   stops mid-chunk, so a queue that survived the reset would hand out the old chunk's actions);
 - **sessions are separate** (deterministic policies: ACT): two connections stepped in turn, on different
-  observations, each get their own in-process actions. Diffusion Policy samples from torch's global generator, which
-  the sessions share, so this part is skipped for it;
+  observations, each get their own in-process actions. Diffusion Policy and LingBot-VA sample from torch's global
+  generator, which the sessions share, so this part is skipped for them;
 - **latency**: the server's ``infer_ms`` on the steps that run the model (LeRobot's queue is empty) and on those
   served from the queue, and the client's round trip.
 
@@ -43,10 +43,24 @@ def observations(loaded: LoadedPolicy, n: int, seed: int) -> list[dict]:
     return out
 
 
-def in_process(loaded: LoadedPolicy, obs: list[dict], seed: int = 0) -> list[np.ndarray]:
+def queue_empty(policy) -> bool:
+    """Whether the next select_action runs the model: ACT's and LingBot-VA's ``_action_queue`` or Diffusion Policy's
+    action queue is empty (LingBot-VA's first chunk is shorter than the others, so a fixed period would misfile it)."""
+    q = getattr(policy, "_action_queue", None)
+    if q is None and isinstance(getattr(policy, "_queues", None), dict):
+        q = policy._queues.get("action")
+    return q is None or len(q) == 0
+
+
+def in_process(loaded: LoadedPolicy, obs: list[dict], seed: int = 0) -> tuple[list[np.ndarray], list[bool]]:
+    """The actions of one in-process session after ``reset(seed)``, and which steps ran the model."""
     s = loaded.session()
     s.reset(seed=seed)
-    return [s.select_action(o) for o in obs]
+    actions, model_steps = [], []
+    for o in obs:
+        model_steps.append(queue_empty(s.policy))
+        actions.append(s.select_action(o))
+    return actions, model_steps
 
 
 def ms(xs: list[float]) -> dict:
@@ -71,8 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     n_act = int(getattr(loaded.cfg, "n_action_steps", 1) or 1)
     n = 2 * n_act + 3
     obs_a, obs_b = observations(loaded, n, 1), observations(loaded, n, 2)
-    ref_a, ref_b = in_process(loaded, obs_a), in_process(loaded, obs_b)
-    deterministic = loaded.cfg.type != "diffusion"
+    (ref_a, model_steps), (ref_b, _) = in_process(loaded, obs_a), in_process(loaded, obs_b)
+    deterministic = loaded.cfg.type not in ("diffusion", "lingbot_va")
     problems: list[str] = []
     report: dict = {"policy_type": loaded.cfg.type, "n_action_steps": n_act, "steps": n}
 
@@ -94,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             c.reset(seed=0)
             for t, o in enumerate(obs_a):
                 got.append(c.select_action(o))
-                (model_ms if t % n_act == 0 else queue_ms).append(c.last_timing["infer_ms"])
+                (model_ms if model_steps[t] else queue_ms).append(c.last_timing["infer_ms"])
                 rtt.append(c.last_timing["roundtrip_ms"])
             compare("served_vs_in_process", got, ref_a)
             c.reset(seed=0)
@@ -110,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
                 compare("session_1_of_2", g1, ref_a)
                 compare("session_2_of_2", g2, ref_b)
         else:
-            report["sessions"] = "skipped: Diffusion Policy samples from torch's global generator, shared by the sessions"
+            report["sessions"] = f"skipped: {loaded.cfg.type} samples from torch's global generator, shared by the sessions"
     report["latency_ms"] = {"model_step_infer": ms(model_ms), "queue_step_infer": ms(queue_ms), "roundtrip": ms(rtt)}
     report["problems"] = problems
     report["ok"] = not problems

@@ -61,6 +61,11 @@ class LoadedPolicy:
         self.device = torch.device(device)
         cfg = PreTrainedConfig.from_pretrained(self.dir)
         cfg.device = device
+        if cfg.type == "lingbot_va" and getattr(cfg, "attn_mode", None) == "flex":
+            # LingBot-VA trains with FlexAttention's block masks (attn_mode "flex", LeRobot's "training only") and
+            # infers with SDPA over its KV cache ("torch"); the attention modules hold no weights, so the checkpoint
+            # loads the same under either.
+            cfg.attn_mode = "torch"
         self.cfg = cfg
         self.policy = get_policy_class(cfg.type).from_pretrained(self.dir, config=cfg)
         self.policy.to(self.device).eval()
