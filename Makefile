@@ -36,8 +36,8 @@ install-test: venv
 test: install-test env-metaworld  # the Meta-World venv: the served-policy client test runs in it
 	$(PY) -m pytest -q -m "not libero and not lerobot"  # LIBERO's and LeRobot's tests have their own steps: make test-libero, make test-lerobot
 
-# The tests that need the LeRobot venv (5.6 GiB; make test leaves them out): himem bench peers end to end, --tiny
-test-lerobot: install-test env-lerobot
+# The tests that need the LeRobot venv (5.6 GiB; make test leaves them out): himem bench peers end to end (--tiny), LingBot-VA reduced
+test-lerobot: install-test env-lerobot-lingbot  # env-lerobot, plus LingBot-VA's extra for its reduced-size test
 	$(PY) -m pytest -q -m lerobot
 
 test-fast:
