@@ -27,6 +27,12 @@ def atomic_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def atomic_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
 def append_row(path: Path, row: dict[str, Any]) -> None:
     """One JSON line, flushed and synced: a kill leaves at most a cut last line, which ``done_keys`` skips."""
     with path.open("a") as f:
