@@ -12,7 +12,7 @@ APT_PACKAGES := make python3-venv libegl1 libgl1-mesa-dri libopengl0
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv system-deps install install-test quickstart test test-lerobot test-fast lint env-metaworld bench-metaworld env-libero test-libero env-lerobot bench-peers lerobot-smoke
+.PHONY: venv system-deps install install-test quickstart test test-lerobot test-fast lint env-metaworld bench-metaworld env-libero env-libero-ray test-libero env-lerobot bench-peers lerobot-smoke
 
 venv:
 	@if [ "$(PY)" = "$(VENV)/bin/python" ] && [ ! -x "$(PY)" ]; then python3 -m venv $(VENV); fi
@@ -71,10 +71,15 @@ env-libero:
 	.venv-libero/bin/python -m pip install -q -r envs/libero/requirements.txt
 	.venv-libero/bin/python -m pip install -q --no-deps -e .
 
-# The LIBERO tests on their own (CI's LIBERO step): builds .venv-libero, then runs the tests marked libero (a served
-# policy, one scripted-expert demonstration)
-test-libero: install-test env-libero
-	$(PY) -m pytest -q -m libero tests/bench/test_libero.py tests/bench/test_libero_experts.py tests/data/test_hdf5.py
+# Ray in .venv-libero, for `eval --ray ADDRESS` across machines (docs/libero.md); optional, so env-libero stays lean
+env-libero-ray: env-libero
+	.venv-libero/bin/python -m pip install -q -r envs/libero/requirements-ray.txt
+
+# The LIBERO tests on their own (CI's LIBERO step): builds .venv-libero (with Ray), then runs the tests marked libero (a
+# served policy, one scripted-expert demonstration, evaluation over worker processes and a two-worker Ray cluster)
+test-libero: install-test env-libero-ray
+	$(PY) -m pytest -q -m libero tests/bench/test_libero.py tests/bench/test_libero_experts.py tests/bench/test_libero_scale.py \
+		tests/data/test_hdf5.py
 
 # LeRobot 0.6.1 in its own Python 3.12 venv (it needs Python >= 3.12, torch < 2.12, numpy < 2.3): LeRobot's own
 # dataset reader, lerobot-train and a policy server around its checkpoints (envs/lerobot; docs/peers.md). PY312 is
