@@ -74,7 +74,7 @@ env-libero:
 # The LIBERO tests on their own (CI's LIBERO step): builds .venv-libero, then runs the tests marked libero (a served
 # policy, one scripted-expert demonstration)
 test-libero: install-test env-libero
-	$(PY) -m pytest -q -m libero tests/bench/test_libero.py tests/bench/test_libero_experts.py tests/data/test_hdf5.py
+	$(PY) -m pytest -q -m libero tests/bench/test_libero.py tests/bench/test_libero_experts.py tests/bench/test_libero_plus.py tests/data/test_hdf5.py
 
 # LeRobot 0.6.1 in its own Python 3.12 venv (it needs Python >= 3.12, torch < 2.12, numpy < 2.3): LeRobot's own
 # dataset reader, lerobot-train and a policy server around its checkpoints (envs/lerobot; docs/peers.md). PY312 is
