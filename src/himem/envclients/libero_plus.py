@@ -627,13 +627,17 @@ class LiberoPlusEnv(LiberoEnv):
         return int(m.mat_texid[i]) if i >= 0 and m.mat_texid[i] >= 0 else None
 
     def _surface_texture(self) -> int | None:
-        """The texture of what the objects stand on: the table top where the scene has a table, else the floor."""
+        """The texture of what the objects stand on: the table top where the scene has a table (``table_visual`` in
+        LIBERO's table, kitchen and study arenas, the ``living_room_table`` material in its living room), else the floor."""
         mj, m = self.mujoco, self.model
-        for geom in ("table_visual", "floor"):
-            g = mj.mj_name2id(m, mj.mjtObj.mjOBJ_GEOM, geom)
-            if g >= 0 and m.geom_matid[g] >= 0 and m.mat_texid[m.geom_matid[g]] >= 0:
-                return int(m.mat_texid[m.geom_matid[g]])
-        return None
+        g = mj.mj_name2id(m, mj.mjtObj.mjOBJ_GEOM, "table_visual")
+        if g >= 0 and m.geom_matid[g] >= 0 and m.mat_texid[m.geom_matid[g]] >= 0:
+            return int(m.mat_texid[m.geom_matid[g]])
+        t = self._texture_of_material("living_room_table")
+        if t is not None:
+            return t
+        g = mj.mj_name2id(m, mj.mjtObj.mjOBJ_GEOM, "floor")
+        return int(m.mat_texid[m.geom_matid[g]]) if g >= 0 and m.geom_matid[g] >= 0 and m.mat_texid[m.geom_matid[g]] >= 0 else None
 
     def _tex_view(self, t: int) -> np.ndarray:
         m = self.model
