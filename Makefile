@@ -5,7 +5,7 @@
 VENV ?= .venv
 PY ?= $(VENV)/bin/python
 EXTRAS ?= sim,flow,serve
-TEST_EXTRAS ?= sim,flow,serve,qwen,text,lerobot,hdf5,dev
+TEST_EXTRAS ?= sim,flow,serve,qwen,text,lerobot,hdf5,profile,dev
 # System packages (Debian/Ubuntu) for the venv and for offscreen MuJoCo rendering through EGL + Mesa on the CPU:
 # libegl1 pulls libegl-mesa0/libglvnd0; PyOpenGL also needs a GL library (libopengl0). Checked by hiding the libraries.
 APT_PACKAGES := make python3-venv libegl1 libgl1-mesa-dri libopengl0

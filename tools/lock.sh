@@ -5,7 +5,7 @@
 # is pinned outside the resolution. Run from the repository root: tools/lock.sh
 set -euo pipefail
 [ -z "${SSL_CERT_FILE:-}" ] && [ -f /etc/ssl/certs/ca-certificates.crt ] && export SSL_CERT_FILE=/etc/ssl/certs/ca-certificates.crt
-EXTRAS="sim flow serve qwen text lerobot hdf5 dev"  # = the Makefile's TEST_EXTRAS
+EXTRAS="sim flow serve qwen text lerobot hdf5 profile dev"  # = the Makefile's TEST_EXTRAS
 TORCH=2.13.0
 OPENPI_CLIENT=0.1.2
 work=$(mktemp -d)
