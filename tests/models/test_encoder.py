@@ -274,3 +274,28 @@ def test_spatial_query_learns_which_slot_the_instruction_names(source, palette):
         loss.backward()
         opt.step()
     assert loss.item() < 0.3, loss.item()  # chance is ln 3 = 1.10
+
+
+def test_palette_table_fills_as_colours_are_seen_and_matches_the_whole_table():
+    """The lookup table computes a colour when a frame first shows it: whatever the batches and their order, every
+    entry equals the nearest-entry computation over all 256^3 colours at once, and a colour seen before is not
+    computed again."""
+    from himem.models import encoder as E
+
+    g = torch.Generator().manual_seed(0)
+    pq = PixelQuery(dim=4, queries=1, cameras=1, image_size=8, palette=16)
+    pq.init_palette(torch.rand(6, 3, 8, 8, generator=g))
+    every = torch.arange(1 << 24)
+    whole = torch.cat([pq._nearest_direct(E._rgb8_at(every[s : s + (1 << 20)])) for s in range(0, 1 << 24, 1 << 20)])
+    for n in (1, 64, 4096, 200_000):  # batches of many sizes fill the table
+        code = torch.randint(0, 1 << 24, (n,), generator=g)
+        pix = E._rgb8_at(code).t()[None]  # (1, 3, n)
+        assert torch.equal(pq.nearest(pix)[0], whole[code])
+    filled = int((pq._lut >= 0).sum())
+    assert 0 < filled < 250_000  # only the colours seen
+    calls = []
+    direct = pq._nearest_direct
+    pq._nearest_direct = lambda rgb: calls.append(len(rgb)) or direct(rgb)
+    pq.nearest(E._rgb8_at(code).t()[None])  # every colour known: nothing computed
+    assert calls == []
+    assert torch.equal(pq._lut[pq._lut >= 0], whole[pq._lut >= 0].to(torch.int16))

@@ -204,14 +204,23 @@ class PixelQuery(nn.Module):
     def nearest(self, pix: Tensor) -> Tensor:
         """pix (N, 3, P) in [0, 1] -> (N, P) int64: the index of each pixel's nearest palette entry in the key space.
 
-        A lookup table over the 256^3 8-bit colours (built once per palette, 16 MB), so a frame costs one gather: the
-        frames are 8-bit renders, and any other input is rounded to the nearest 8-bit colour first."""
+        A lookup table over the 256^3 8-bit colours, one entry per colour (the frames are 8-bit renders; any other
+        input is rounded to the nearest 8-bit colour first), filled as colours are first seen: a frame costs one
+        gather, and only the few thousand colours a scene shows are ever computed (filling all 16.7M would cost
+        seconds in every process that builds an encoder, the first policy step included). An entry is the same
+        number whichever batch first fills it (``_nearest_direct`` is row-wise; tested against the whole table)."""
         if self._lut is None or self._lut_of is not self.palette or self._lut_version != self.palette._version:
-            self._lut = torch.cat([self._nearest_direct(_rgb8(s, s + (1 << 20), self.palette.device)).to(torch.uint8)
-                                   for s in range(0, 1 << 24, 1 << 20)])  # (256^3,), chunked: no 200 MB colour grid
+            self._lut = torch.full((1 << 24,), -1, dtype=torch.int16, device=self.palette.device)  # -1: not computed yet
             self._lut_of, self._lut_version = self.palette, self.palette._version
         q = (pix.clamp(0, 1) * 255 + 0.5).to(torch.int64)  # (N, 3, P)
-        return self._lut[(q[:, 0] << 16) | (q[:, 1] << 8) | q[:, 2]].long()
+        code = (q[:, 0] << 16) | (q[:, 1] << 8) | q[:, 2]  # (N, P) colour index r << 16 | g << 8 | b
+        near = self._lut[code]  # (N, P)
+        miss = near < 0
+        if bool(miss.any()):  # colours not seen before: compute them once
+            new = torch.unique(code[miss])  # (M,)
+            self._lut[new] = self._nearest_direct(_rgb8_at(new)).to(torch.int16)
+            near = self._lut[code]
+        return near.long()
 
     def _nearest_direct(self, rgb: Tensor) -> Tensor:
         """rgb (M, 3) -> (M,) nearest palette index: argmin_k ||f - c_k||^2 = argmax_k (2 f . c_k - ||c_k||^2)."""
@@ -230,10 +239,9 @@ def palette_features(rgb: Tensor) -> Tensor:
     return torch.cat([rgb / (s + 0.15), 0.3 * s / 3], -1)
 
 
-def _rgb8(start: int, stop: int, device) -> Tensor:
-    """The 8-bit colours with index r << 16 | g << 8 | b in [start, stop) as (stop - start, 3) floats in [0, 1]."""
-    i = torch.arange(start, stop, device=device)
-    return torch.stack([(i >> 16) & 255, (i >> 8) & 255, i & 255], -1).float() / 255
+def _rgb8_at(code: Tensor) -> Tensor:
+    """Colour indices r << 16 | g << 8 | b (M,) -> the colours (M, 3) as floats in [0, 1]."""
+    return torch.stack([(code >> 16) & 255, (code >> 8) & 255, code & 255], -1).float() / 255
 
 
 class ObservationEncoder(nn.Module):
