@@ -175,3 +175,36 @@ def test_store_create_refuses_mismatch(tmp_path):
 def test_synthetic_store(tmp_path):
     s = make_synthetic_store(tmp_path / "syn", episodes=3, T=12, size=16, action_free=1)
     assert len(s) == 3 and not s.read_episode(2).action_mask.any() and s.read_episode(0).action_mask.all()
+
+
+def test_direct_chunk_reads_equal_zarrs_and_other_layouts_go_through_zarr(tmp_path):
+    """Episodes are read straight from their chunk files (the layout the store writes); every window of every field
+    equals what zarr reads, edge chunks and empty windows included; an array of another layout (zstd, say) is read
+    by zarr itself."""
+    import zarr
+
+    from himem.data import store as S
+
+    s = _store(tmp_path)
+    ep = _ep(T=37, seed=3)
+    i = s.append(ep)
+    g = s._group(i)
+    z = zarr.open_group(str(s._path(i)), mode="r")
+    keys = ["images/front", "images/wrist", "proprio", "action", "action_mask"]
+    for key in keys:
+        arr = g[key]
+        assert isinstance(arr, S._ChunkFiles), key
+        ref = z[key]
+        assert arr.shape == ref.shape and arr.chunks == ref.chunks and arr.dtype == ref.dtype
+        for a, b in [(0, 37), (0, 1), (15, 17), (16, 32), (30, 37), (36, 40), (5, 5), (20, 3)]:
+            got, want = arr[a:b], ref[a:b]
+            assert got.dtype == want.dtype and got.shape == want.shape and np.array_equal(got, want), (key, a, b)
+            assert got.flags.writeable
+    # another codec: zarr reads it
+    other = zarr.create_array(str(s._path(i) / "extras" / "zstd_field"), shape=(37, 2), chunks=(10, 2), dtype="float32",
+                              compressors=zarr.codecs.ZstdCodec())
+    other[:] = np.ones((37, 2), np.float32)
+    arr = S._EpisodeGroup(s._path(i))["extras/zstd_field"]
+    assert not isinstance(arr, S._ChunkFiles) and np.array_equal(arr[:], np.ones((37, 2), np.float32))
+    with pytest.raises(KeyError):
+        S._EpisodeGroup(s._path(i))["no_such_field"]

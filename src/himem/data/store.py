@@ -238,6 +238,91 @@ class _Owner:
         os.close(self.fd)
 
 
+class _ChunkFiles:
+    """One array of an episode read straight from its chunk files, for the layout this store writes: zarr v3, a
+    regular grid chunked in time only, the default ``c/<j>/0/...`` chunk keys, and the codecs bytes (little-endian)
+    + blosc. ``shape``, ``chunks`` and ``[start:stop]`` as a zarr array (a missing chunk file reads as the fill value,
+    as zarr reads it). Reading this way skips zarr's async machinery, ~3 ms a call on the CPU, which is most of the
+    cost of reading a small episode (two cameras of 32 px frames, ~100 steps); ``_EpisodeGroup`` uses zarr for
+    anything else."""
+
+    def __init__(self, path: Path, shape: tuple[int, ...], chunks: tuple[int, ...], dtype: np.dtype, fill):
+        self.path, self.shape, self.chunks, self.dtype, self.fill = path, shape, chunks, dtype, fill
+
+    @classmethod
+    def from_meta(cls, path: Path, meta: dict) -> _ChunkFiles | None:
+        """The reader for an array's zarr.json, or None where its layout is not the one this store writes."""
+        try:
+            if meta.get("zarr_format") != 3 or meta.get("node_type") != "array" or meta.get("storage_transformers"):
+                return None
+            grid, keys, codecs = meta["chunk_grid"], meta["chunk_key_encoding"], meta["codecs"]
+            if grid["name"] != "regular" or keys["name"] != "default" or keys.get("configuration", {}).get("separator", "/") != "/":
+                return None
+            if [c["name"] for c in codecs] != ["bytes", "blosc"] or not isinstance(meta["data_type"], str):
+                return None
+            dtype = np.dtype(meta["data_type"])
+            if dtype.itemsize > 1 and codecs[0].get("configuration", {}).get("endian", "little") != "little":
+                return None
+            shape, chunks = tuple(int(n) for n in meta["shape"]), tuple(int(n) for n in grid["configuration"]["chunk_shape"])
+            if not shape or len(chunks) != len(shape) or chunks[1:] != shape[1:] or chunks[0] <= 0:
+                return None
+            fill = meta["fill_value"]
+            fill = float(fill) if isinstance(fill, str) else fill  # "NaN", "Infinity"
+            return cls(path, shape, chunks, dtype, fill)
+        except (KeyError, TypeError, ValueError, AttributeError):
+            return None
+
+    def _chunk(self, j: int) -> np.ndarray:
+        from numcodecs import blosc
+
+        f = self.path.joinpath("c", str(j), *["0"] * (len(self.shape) - 1))
+        try:
+            buf = f.read_bytes()
+        except FileNotFoundError:
+            return np.full(self.chunks, self.fill, dtype=self.dtype)
+        return np.frombuffer(blosc.decompress(buf), dtype=self.dtype).reshape(self.chunks)
+
+    def __getitem__(self, sl: slice) -> np.ndarray:
+        if not isinstance(sl, slice):
+            raise TypeError("_ChunkFiles reads row ranges: arr[start:stop]")
+        start, stop, step = sl.indices(self.shape[0])
+        if step != 1:
+            raise ValueError("_ChunkFiles reads contiguous row ranges")
+        if stop <= start:
+            return np.empty((0, *self.shape[1:]), dtype=self.dtype)
+        c = self.chunks[0]
+        j0, j1 = start // c, -(-stop // c)
+        parts = [self._chunk(j) for j in range(j0, j1)]
+        block = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        return np.array(block[start - j0 * c : stop - j0 * c])  # a writable copy, as zarr returns
+
+
+class _EpisodeGroup:
+    """An episode's group, opened from its zarr.json: ``attrs``, and ``g[key]`` an array (``_ChunkFiles``, or a zarr
+    array where the layout is another)."""
+
+    def __init__(self, path: Path):
+        meta = json.loads((path / "zarr.json").read_text())
+        if not isinstance(meta, dict) or meta.get("zarr_format") != 3 or meta.get("node_type") != "group":
+            raise ValueError("zarr.json is not a zarr v3 group")
+        self.path, self.attrs, self._zarr = path, meta.get("attributes", {}), None
+
+    def __getitem__(self, key: str):
+        p = self.path / key
+        try:
+            meta = json.loads((p / "zarr.json").read_text())
+        except FileNotFoundError:
+            raise KeyError(key) from None
+        arr = _ChunkFiles.from_meta(p, meta) if isinstance(meta, dict) else None
+        if arr is not None:
+            return arr
+        if self._zarr is None:
+            import zarr
+
+            self._zarr = zarr.open_group(str(self.path), mode="r")
+        return self._zarr[key]
+
+
 @dataclass(frozen=True)
 class EpisodeInfo:
     index: int  # episode index in the store
@@ -624,16 +709,14 @@ class EpisodeStore:
     def _path(self, i: int) -> Path:
         return self.root / EP_DIR / f"{i:06d}"
 
-    def _group(self, i: int):
-        import zarr
-
+    def _group(self, i: int) -> _EpisodeGroup:
         g = self._groups.get(i)
         if g is None:
             path = self._path(i)
             if not (path / "zarr.json").exists():
                 raise DataError(f"store {self.root}: episode {i} does not exist (have {len(self)} episodes)")
             try:
-                g = zarr.open_group(str(path), mode="r")
+                g = _EpisodeGroup(path)
                 _ = dict(g.attrs)["length"]
             except Exception as e:  # noqa: BLE001 (any zarr failure becomes the named error)
                 raise DataError(
