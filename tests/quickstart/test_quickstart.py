@@ -32,6 +32,11 @@ def test_ablation_labels_and_configs(tmp_path):
     assert ns.finetune.init_from_stage2 is False and ns.finetune.alpha_h == 0.0
     assert variant_config(cfg, "dense_history").memory.teacher_warmup_steps == cfg.train3.steps
     assert variant_run(tmp_path / "run", "no_stage2").name == "run_no_stage2"
+    # the robustness variants: the full model and w/o Stage II on augmented frames, nothing else changed
+    aug, ns_aug = variant_config(cfg, "augmented"), variant_config(cfg, "no_stage2_augmented")
+    assert (aug.data.aug_shift, aug.data.aug_brightness, aug.data.aug_hue) == (2, 0.2, 0.0)
+    assert aug.finetune == cfg.finetune and aug.memory == cfg.memory
+    assert ns_aug.data == aug.data and ns_aug.finetune == ns.finetune
 
 
 def test_oracle_boundaries_are_the_expert_segment_starts(tmp_path):

@@ -196,3 +196,32 @@ def test_padded_steps_skip_the_encoder_without_changing_the_loss(setup):
     for a, b in zip(grads, grads_all, strict=True):
         if a is not None:
             torch.testing.assert_close(a, b)
+
+
+def test_policy_pretraining_sees_augmented_frames(setup, monkeypatch):
+    """data.aug_*: the LatentPolicy trains on shifted frames; the same seed without augmentation draws the same
+    batches unshifted (so the difference is the augmentation alone)."""
+    import shutil
+
+    from himem.stages import stage2
+
+    cfg, run, store = setup
+    got = []
+    forward = LatentPolicy.forward
+
+    def spy(self, batch):
+        got.append(batch[C.OBS_IMAGES].clone())
+        return forward(self, batch)
+
+    monkeypatch.setattr(LatentPolicy, "forward", spy)
+    stage2.train(cfg, run, progress=False, stop_at=2)  # discovery, labels, then 2 plain pretraining steps
+    plain, got[:] = list(got), []
+    other = run.parent / "aug"
+    for part in ("latents", "skills"):
+        shutil.copytree(run / part, other / part)
+    stage2.pretrain(apply_overrides(cfg, ["data.aug_shift=2"]), other, progress=False, stop_at=2)
+    assert len(got) == len(plain) == 2
+    for a, p in zip(got, plain):
+        assert a.shape == p.shape and not torch.equal(a, p)
+        # a shift copies pixels: every augmented value is one of the plain batch's values
+        assert bool(torch.isin(a.unique(), p.unique()).all())

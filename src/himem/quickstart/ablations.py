@@ -20,6 +20,11 @@
   of the discovered skill boundaries; everything else, the Stage II init and its skill latents included, is the main
   run's. An upper bound on what the memory gains from better boundaries; it needs demonstrations recorded by
   ``himem collect``. Trained under ``RUN_oracle_boundaries/``.
+- ``augmented``, ``no_stage2_augmented``: the full model and w/o Stage II trained on augmented frames (``AUGMENT``:
+  random shifts and colour jitter, ``himem.data.augment``), for zero-shot robustness (docs/eval.md). ``augmented``
+  trains its own Stage II (the encoder learns there too) under ``RUN_augmented/``; ``no_stage2_augmented`` is
+  ``no_stage2`` with the same augmentation, under ``RUN_no_stage2_augmented/``. Augmented frames cannot use the conv
+  stem cache, so their Stage III runs the frozen conv stages at every step.
 - ``minus_<addition>``: the full model with one of our additions to the paper removed (``ADDITIONS``), so that a
   reader can credit the paper and the additions separately. Those that change Stage II train their own, as
   ``paper_literal`` does; the others are Stage III variants of the main run's Stage II.
@@ -53,8 +58,13 @@ ADDITIONS: dict[str, tuple[list[str], bool]] = {
     "pooled_ratio": (["skills.ratio_per_sequence=true"], True),
 }
 PAPER_LITERAL: list[str] = [o for overrides, _ in ADDITIONS.values() for o in overrides]
+# Training-time augmentation for the robustness variants: a 2-pixel shift of the 32 px frames (DrQ's 4 of 84) and
+# brightness / contrast / saturation jitter. No hue jitter: the instructions name colours ("the red block"), and a
+# rotated hue would make the frames contradict them.
+AUGMENT: list[str] = ["data.aug_shift=2", "data.aug_brightness=0.2", "data.aug_contrast=0.2", "data.aug_saturation=0.2"]
 ADDITION_VARIANTS = tuple(f"minus_{a}" for a in ADDITIONS)
-OWN_STAGE2 = ("paper_literal", *(f"minus_{a}" for a, (_, stage2) in ADDITIONS.items() if stage2))
+OWN_STAGE2 = ("paper_literal", "augmented", *(f"minus_{a}" for a, (_, stage2) in ADDITIONS.items() if stage2))
+AUGMENTED_VARIANTS = ("augmented", "no_stage2_augmented")
 
 
 class _Rows:
@@ -126,6 +136,10 @@ def variant_config(cfg: HiMemConfig, variant: str) -> HiMemConfig:
         return apply_overrides(cfg, [f"memory.teacher_warmup_steps={cfg.train3.steps}", "finetune.alpha_b=0.0"])
     if variant == "paper_literal":
         return apply_overrides(cfg, PAPER_LITERAL)
+    if variant == "augmented":
+        return apply_overrides(cfg, AUGMENT)
+    if variant == "no_stage2_augmented":
+        return apply_overrides(variant_config(cfg, "no_stage2"), AUGMENT)
     if variant.startswith("minus_") and variant[len("minus_"):] in ADDITIONS:
         return apply_overrides(cfg, ADDITIONS[variant[len("minus_"):]][0])
     raise ValueError(f"unknown variant {variant!r}")
@@ -162,7 +176,7 @@ def train_variant(cfg: HiMemConfig, run: Path, variant: str, progress: bool = Tr
         return stage3.train(vcfg, vrun, resume=True, progress=progress, cache_dir=run / "cache")
     store = EpisodeStore(cfg.data.store)
     sources = stage3.default_sources(cfg, run, store)  # Z^l of Stage I (+ Stage II labels, replaced below)
-    if variant == "no_stage2":
+    if variant in ("no_stage2", "no_stage2_augmented"):
         sources.update(fixed_interval_labels(store, cfg.data.chunk, cfg.skills.skill_dim))
     elif variant == "oracle_boundaries":
         sources.update(expert_segment_labels(store))  # Z^l and the Stage II skill latents stay; only the boundaries change

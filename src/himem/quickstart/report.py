@@ -16,6 +16,8 @@ METHOD_NAMES = {
     "dense_history": "dense history",
     "paper_literal": "paper-literal",
     "oracle_boundaries": "expert boundaries (oracle)",
+    "augmented": "HiMem-WAM, augmented",
+    "no_stage2_augmented": "w/o Stage II, augmented",
     "minus_subgoal": "- L_sub",
     "minus_chunk_discount": "- chunk discount",
     "minus_palette": "- palette queries + grounding",

@@ -31,6 +31,7 @@ from himem.artifacts.flow import check_flow
 from himem.artifacts.latents import open_latents
 from himem.artifacts.skills import SkillLabelSource, open_skills, skills_current, write_skills
 from himem.config import to_dict
+from himem.data.augment import training_transform
 from himem.data.discovery import DiscoveryDataset, latent_stats, pad_latents
 from himem.data.normalize import load_or_compute_stats
 from himem.data.sampler import WindowDataset
@@ -170,7 +171,7 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
         full["_stage2"]["grounding"] = gm
         print("stage2/ground: " + ", ".join(f"{k} {v:.3g}" for k, v in gm.items()), flush=True)
     pt = Trainer(policy, pds, cfg.train2, run / "stage2", full, norm_stats=stats, seed=cfg.seed, progress=progress, desc="stage2/policy",
-                 inputs=inputs, resume_rules=POLICY_RESUME_RULES)
+                 inputs=inputs, resume_rules=POLICY_RESUME_RULES, batch_transform=training_transform(cfg))
     return pt.fit(resume=point or False, stop_at=stop_at)
 
 

@@ -38,6 +38,7 @@ from himem.artifacts.common import require_store, split_episodes
 from himem.artifacts.latents import open_latents
 from himem.artifacts.skills import open_skills
 from himem.config import HiMemConfig, check_carry, to_dict
+from himem.data.augment import Augment, training_transform
 from himem.data.collate import trim_collate
 from himem.data.normalize import load_or_compute_stats
 from himem.data.sampler import StreamBatches, WindowDataset
@@ -66,8 +67,10 @@ def default_sources(cfg: HiMemConfig, run: Path, store: EpisodeStore) -> dict:
 
 
 def use_feature_cache(cfg: HiMemConfig) -> bool:
-    """Cached features need a frozen encoder and a planner that reads no raw images (the small one)."""
-    return cfg.finetune.freeze_encoder and cfg.finetune.cache_features and cfg.policy.planner == "small"
+    """Cached features need a frozen encoder, a planner that reads no raw images (the small one), and frames that are
+    not augmented (data.aug_*: every step sees other frames)."""
+    return (cfg.finetune.freeze_encoder and cfg.finetune.cache_features and cfg.policy.planner == "small"
+            and Augment.from_config(cfg.data) is None)
 
 
 def use_stem_cache(cfg: HiMemConfig) -> bool:
@@ -75,6 +78,8 @@ def use_stem_cache(cfg: HiMemConfig) -> bool:
     no spatial query reads a map inside the frozen stages."""
     n = cfg.finetune.freeze_conv_stages
     if not (n and cfg.finetune.cache_features) or cfg.finetune.freeze_encoder:  # (a frozen encoder caches x_t instead)
+        return False
+    if Augment.from_config(cfg.data) is not None:  # augmented frames: the frozen stages run on them at every step
         return False
     pol = cfg.policy
     if pol.spatial_queries and pol.spatial_source != "pixels":
@@ -196,5 +201,6 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
     full["_stage3"]["window_length"] = ds.L
     trainer = Trainer(model, ds, cfg.train3, out, full, norm_stats=stats, seed=cfg.seed, progress=progress,
                       collate_fn=trim_collate(cfg.data.chunk), desc="stage3" if cfg.memory.enabled else "stage3_no_memory",
-                      inputs=inputs, resume_rules=rules, batch_order=batch_order(cfg, ds))
+                      inputs=inputs, resume_rules=rules, batch_order=batch_order(cfg, ds),
+                      batch_transform=training_transform(cfg))
     return trainer.fit(resume=point or False, stop_at=stop_at)

@@ -139,11 +139,15 @@ class Trainer:
         inputs: dict[str, Any] | None = None,
         resume_rules: rs.ResumeRules | None = None,
         batch_order: Callable[..., Any] | None = None,
+        batch_transform: Callable[..., dict] | None = None,
     ):
         # inputs: what the data is (store fingerprint, episode lists), recorded so a resume can refuse other data;
         # resume_rules: which config sections a resume must find unchanged (himem.train.resume);
         # batch_order(batch_size=, seed=, rank=, world=): the batches of item indices in place of ResumableBatches (an
-        # endless iterable with the same saved position, .epoch and .offset; e.g. himem.data.sampler.StreamBatches)
+        # endless iterable with the same saved position, .epoch and .offset; e.g. himem.data.sampler.StreamBatches);
+        # batch_transform(batch, step=, micro=, rank=): applied to every training batch before the model sees it, its
+        # randomness keyed by those (himem.data.augment.batch_transform), so a resumed run draws what an uninterrupted one does
+        self.batch_transform = batch_transform
         self.inputs, self.resume_rules = dict(inputs or {}), resume_rules or rs.ResumeRules()
         self.cfg, self.run_dir, self.seed = cfg, Path(run_dir), seed
         self.full_config, self.norm_stats = full_config, norm_stats
@@ -386,6 +390,8 @@ class Trainer:
             loss_acc = 0.0
             for micro in range(cfg.grad_accum):
                 batch = _to_device(next(it), self.device)
+                if self.batch_transform is not None:
+                    batch = self.batch_transform(batch, step=self.step, micro=micro, rank=self.rank)
                 sync_ctx = self.model.no_sync() if (self.world > 1 and micro < cfg.grad_accum - 1 and hasattr(self.model, "no_sync")) else _null()
                 with sync_ctx:
                     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
