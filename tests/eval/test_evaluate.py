@@ -102,6 +102,8 @@ def test_cli_eval_videos_trace_json_and_perturb(tmp_path, capsys):
     assert len(res["videos"]) == 1 and os.path.getsize(res["videos"][0]) > 0
     assert "trace" in res["per_episode"][0] and "trace" not in res["per_episode"][1]  # traces of video episodes only
     assert res["per_episode"][0]["trace"]["phase"][0] >= 0 and res["env"]["perturb"]["image_noise"] == 4.0
+    ev = res["per_episode"][0]["trace"]["events"]  # what each step did: the expert presses its button once (press_single_button: button2)
+    assert len(ev) == res["per_episode"][0]["length"] and [e for e in ev if e] == ["press:button2"]
     with pytest.raises(ConfigError, match="video_dir"):
         from himem.eval import evaluate
 

@@ -66,7 +66,8 @@ def run_episode(policy, env, seed: int, options: dict | None = None, on_step: Ca
     """One closed-loop episode: ``env.reset(seed)``, ``policy.reset(seed)``, act until terminated/truncated.
 
     Every ``policy.select_action`` call is timed. ``record=True`` keeps a per-step trace: ``phase`` (the
-    expert's, from ``info["phase"]``, -1 otherwise) and, when the policy has ``step_info() -> dict``
+    expert's, from ``info["phase"]``, -1 otherwise), ``events`` (what the step did, from ``info["events"]``, e.g.
+    "press:button" or "grasp:block0,release:block1"; "" when nothing or the env does not say) and, when the policy has ``step_info() -> dict``
     (duck-typed, called after each ``select_action``), its keys of ``TRACE_KEYS`` (None where missing); a
     policy without ``step_info`` but with a cumulative ``memory_trace`` property (``HiMemPolicy``) gives
     the write, the gates and the bank size of its newest model step.
@@ -78,7 +79,7 @@ def run_episode(policy, env, seed: int, options: dict | None = None, on_step: Ca
     introspect = callable(getattr(policy, "step_info", None))
     from_trace = not introspect and hasattr(type(policy), "memory_trace")  # HiMemPolicy-style cumulative logs
     seen = [0]
-    trace: dict[str, list] | None = {"phase": []} if record else None
+    trace: dict[str, list] | None = {"phase": [], "events": []} if record else None
     if frames is not None:
         frames.append(obs["images"])
     steps, term, trunc, step_ms = 0, False, False, []
@@ -94,6 +95,7 @@ def run_episode(policy, env, seed: int, options: dict | None = None, on_step: Ca
         nobs, _, term, trunc, info = env.step(action)
         if trace is not None:
             trace["phase"].append(int(info.get("phase", -1)))
+            trace["events"].append(",".join(str(e) for e in info.get("events", ()) or ()))
             for k in TRACE_KEYS if si else ():
                 if k in si:
                     trace.setdefault(k, [None] * steps).append(_plain(si[k]))

@@ -89,6 +89,7 @@ class World:
         self.hold_after_home = False  # waiting for the arms to return to their start poses, then the delay
         self.delay_after_hold = False  # when the current hold ends, the delay begins
         self.distract = False  # distractor delay: waiting for the side button to be pressed (lamp blue)
+        self.events: list[str] = []  # what happened in the last step: "grasp:<obj>", "release:<obj>", "press:<button>"
         self.cue_hidden_step = -1  # observation index from which the cue is no longer visible
         self.feedback: str | None = None  # "correct" | "wrong" shown on the feedback lamp
         self.feedback_left = 0
@@ -331,6 +332,7 @@ class MemSuiteEnv(gym.Env):
         a = np.asarray(action, float).reshape(self.arms, 4)
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action has NaN/inf: {action}")
+        w.events = []
         if w.hold_left > 0:  # hold: the arms stay frozen; a real motion command or a grip change fails
             moved = any(np.max(np.abs(row[:3])) > self.hold_tolerance or bool(row[3] > 0) != arm.close for arm, row in zip(w.arms, a))
             if moved:
@@ -350,11 +352,13 @@ class MemSuiteEnv(gym.Env):
                     if name is not None:
                         arm.holding = name
                         w.objs[name].pos = arm.pos.copy()
+                        w.events.append(f"grasp:{name}")
                         self.task.on_grasp(w, i, name)
             else:
                 if arm.holding is not None:
                     name, arm.holding = arm.holding, None
                     w._drop(name)
+                    w.events.append(f"release:{name}")
                     self.task.on_release(w, i, name)
                 arm.opening = min(1.0, arm.opening + 0.5)
             if arm.holding is not None:
@@ -365,6 +369,7 @@ class MemSuiteEnv(gym.Env):
             near = [np.linalg.norm(arm.pos[:2] - o.pos[:2]) < S.BUTTON_HALF and arm.pos[2] < PRESS_Z for arm in w.arms]
             if any(near) and not o.down:
                 o.down = True
+                w.events.append(f"press:{o.name}")
                 if o.name != "side":
                     self.task.on_press(w, o.name)
                 elif w.distract:
@@ -406,7 +411,7 @@ class MemSuiteEnv(gym.Env):
             "success": w.success, "is_success": w.success, "failure": w.failure, "failure_reason": w.failure_reason,
             "phase": self.phase, "step": w.t, "hold": w.hold_left > 0, "lamp": w.lamp, "distract": w.distract,
             "cue_hidden": 0 <= w.cue_hidden_step <= w.t, "cue_hidden_step": w.cue_hidden_step,
-            "cue": self.cue, "seed": self.seed_value,
+            "cue": self.cue, "seed": self.seed_value, "events": list(w.events),
         }
 
     def _sync(self) -> None:
