@@ -468,20 +468,25 @@ def test_seed_summary_and_table():
     from himem.quickstart.run import seed_summary
 
     def res(a, b, c):
-        return {"tasks": {"t1": {"memory": "M1", "success": {"himem": a, "no_memory": 0.1},
+        return {"tasks": {"t1": {"memory": "M1", "episodes": 30, "success": {"himem": a, "no_memory": 0.1},
                                  "cue_swap": {"himem": {"mean_success": a}, "no_memory": {"mean_success": 0.2}}},
                           "t2": {"memory": "M1", "success": {"himem": b, "no_memory": 0.3}},
                           "t3": {"memory": "markov", "success": {"himem": c, "no_memory": c}}}}
 
     s = seed_summary([res(0.9, 0.7, 1.0), res(0.8, 0.5, 0.9), res(1.0, 0.6, 0.8)])
     assert s["n"] == 3
-    assert s["tasks"]["t1"]["success"]["himem"] == {"per_seed": [0.9, 0.8, 1.0], "mean": pytest.approx(0.9),
-                                                     "min": 0.8, "max": 1.0}
+    h1 = s["tasks"]["t1"]["success"]["himem"]
+    assert {k: h1[k] for k in ("per_seed", "mean", "min", "max")} == {"per_seed": [0.9, 0.8, 1.0], "mean": pytest.approx(0.9),
+                                                                     "min": 0.8, "max": 1.0}
+    # the 90 episodes of the three seeds pooled: 81 successes, and the interval of that rate
+    assert h1["pooled"]["successes"] == 81 and h1["pooled"]["episodes"] == 90
+    assert h1["pooled"]["ci95"][0] == pytest.approx(0.821, abs=1e-3) and h1["pooled"]["ci95"][1] == pytest.approx(0.947, abs=1e-3)
+    assert "pooled" not in s["tasks"]["t2"]["success"]["himem"]  # (no episode counts given)
     assert s["tasks"]["t1"]["cue_swap"]["no_memory"]["mean"] == pytest.approx(0.2) and s["tasks"]["t2"]["cue_swap"] == {}
     m1 = s["means"]["M1"]["himem"]  # per seed the mean over M1 tasks (0.8, 0.65, 0.8), then over seeds
     assert m1["per_seed"] == pytest.approx([0.8, 0.65, 0.8]) and m1["min"] == pytest.approx(0.65)
     text = seeds_table({"seeds": s})
-    assert "| t1 | M1 | 90% [80-100] | 10% [10-10] |" in text and "| *mean M1* | M1 | **75%** [65-80]" in text
+    assert "| t1 | M1 | 90% [80-100, CI 82-95] | 10% [10-10, CI 5-18] |" in text and "| *mean M1* | M1 | **75%** [65-80]" in text
     assert seeds_table({"tasks": {}}) == ""
 
 

@@ -88,7 +88,8 @@ def results_table(results: dict[str, Any], names: dict[str, str] | None = None) 
 
 def seeds_table(results: dict[str, Any], names: dict[str, str] | None = None) -> str:
     """Markdown table over training seeds (results["seeds"], ``himem quickstart --seeds N``): per task and method the
-    mean success and, in brackets, the lowest and highest seed; then the means per memory type. "" with one seed."""
+    mean success, in brackets the lowest and highest seed, and the 95% Wilson interval of all seeds' episodes pooled;
+    then the means per memory type. "" with one seed."""
     seeds = results.get("seeds")
     if not seeds:
         return ""
@@ -101,7 +102,9 @@ def seeds_table(results: dict[str, Any], names: dict[str, str] | None = None) ->
         if st is None:
             return "-"
         mean = f"{100 * st['mean']:.0f}%"
-        return (f"**{mean}**" if bold else mean) + f" [{100 * st['min']:.0f}-{100 * st['max']:.0f}]"
+        ci = st.get("pooled", {}).get("ci95")
+        pooled = f", CI {100 * ci[0]:.0f}-{100 * ci[1]:.0f}" if ci else ""
+        return (f"**{mean}**" if bold else mean) + f" [{100 * st['min']:.0f}-{100 * st['max']:.0f}{pooled}]"
 
     out = [f"| task | memory | {' | '.join(names.get(m, m) for m in methods)} |", "|---|---|" + "---|" * len(methods)]
     for name, t in seeds["tasks"].items():

@@ -419,11 +419,21 @@ def link_shared_inputs(main_out: Path, seed_out: Path, tasks: tuple[str, ...]) -
 
 
 def seed_summary(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
-    """{"n", "tasks": {task: {variant: {"per_seed", "mean", "min", "max"}}}, "means": {memory type: {variant: ...}}}
-    over the seeds' results.json (success rates and, for memory tasks, the cue swap's mean success)."""
+    """{"n", "tasks": {task: {variant: {"per_seed", "mean", "min", "max", "pooled"}}}, "means": {memory type: {variant:
+    ...}}} over the seeds' results.json (success rates and, for memory tasks, the cue swap's mean success).
 
-    def stats(v: list[float]) -> dict[str, Any]:
-        return {"per_seed": v, "mean": sum(v) / len(v), "min": min(v), "max": max(v)}
+    ``pooled`` (where the results give their episode counts): every seed's evaluation episodes taken together,
+    ``{"successes", "episodes", "rate", "ci95"}`` with the 95% Wilson interval, which says how well the mean is
+    measured (the seeds' range says how much training varies)."""
+    from himem.eval.rollout import wilson_interval
+
+    def stats(v: list[float], episodes: list[int | None] | None = None) -> dict[str, Any]:
+        out = {"per_seed": v, "mean": sum(v) / len(v), "min": min(v), "max": max(v)}
+        if episodes and all(isinstance(n, int) and n > 0 for n in episodes):
+            k = sum(round(r * n) for r, n in zip(v, episodes))
+            n = sum(episodes)
+            out["pooled"] = {"successes": k, "episodes": n, "rate": k / n, "ci95": list(wilson_interval(k, n))}
+        return out
 
     first = per_seed[0]["tasks"]
     tasks: dict[str, Any] = {}
@@ -432,7 +442,7 @@ def seed_summary(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
         out: dict[str, Any] = {"memory": t["memory"], "success": {}, "cue_swap": {}}
         for v in t["success"]:
             vals = [r["tasks"][task]["success"][v] for r in per_seed]
-            out["success"][v] = stats(vals)
+            out["success"][v] = stats(vals, [r["tasks"][task].get("episodes") for r in per_seed])
             groups.setdefault(t["memory"], {}).setdefault(v, []).append(vals)
             if "cue_swap" in t and v in t["cue_swap"]:
                 out["cue_swap"][v] = stats([r["tasks"][task]["cue_swap"][v]["mean_success"] for r in per_seed])
