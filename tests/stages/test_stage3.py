@@ -229,6 +229,40 @@ def test_trimmed_batches_give_the_untrimmed_loss(tmp_path, teacher):
     assert trim_collate(cfg.data.chunk)([ds[3]])[C.OBS_IMAGES].shape[1] == ds.L
 
 
+@pytest.mark.parametrize("window", [0, 8])
+def test_items_cut_at_their_tail_give_the_same_batches(tmp_path, window):
+    """build_dataset(trim=True), what training uses: each item ends K - 1 rows after its last valid step and
+    trim_collate pads the batch back to its longest; every key of every batch equals the full-length items' batch
+    (images and proprio repeat their last row, the timestep stays at the episode's end, the rest are zeros)."""
+    from himem.data.synthetic import make_episode
+
+    cfg, _ = setup(tmp_path, window=window)
+    from himem.data.store import EpisodeStore
+
+    store = EpisodeStore(cfg.data.store)  # 3 episodes of T = 20
+    store.append(make_episode(T=34, size=32, cameras=cfg.data.cameras, seed=9))
+    sources = {C.LATENT_L: FakeSource(cfg.tokenizer.latent_dim, 34), C.LATENT_H: FakeSource(cfg.skills.skill_dim, 34),
+               C.BOUNDARY: FakeSource(None, 34, boundary=True)}
+    sources = {k: _Clip(v, store) for k, v in sources.items()}
+    full = stage3.build_dataset(cfg, store, None, store.episode_indices(), sources)
+    cut = stage3.build_dataset(cfg, store, None, store.episode_indices(), sources, trim=True)
+    K = cfg.data.chunk
+    lengths = [cut[k][C.IN_EPISODE_MASK].shape[0] for k in range(len(cut))]
+    assert max(lengths) == full.L and min(lengths) < full.L
+    assert all(n == min(full.L, v + K - 1) for n, v in zip(lengths, cut.item_lengths()))
+    collate = trim_collate(K)
+    rng = np.random.default_rng(0)
+    groups = [[0, 1, 2], [0, 3], [3], *[rng.choice(len(cut), size=3, replace=False).tolist() for _ in range(6)]]
+    for g in groups:
+        a, b = collate([full[k] for k in g]), collate([cut[k] for k in g])
+        assert a.keys() == b.keys()
+        for key in a:
+            if torch.is_tensor(a[key]):
+                assert a[key].shape == b[key].shape and torch.equal(a[key], b[key]), (g, key)
+            else:
+                assert a[key] == b[key], (g, key)
+
+
 class _Clip:
     """FakeSource rows cut to each episode's own T - 1 transitions."""
 

@@ -54,10 +54,16 @@ class WindowDataset(Dataset):
         starts: str = "all",
         load_images: bool = True,
         stride: int = 0,
+        tail: int | None = None,
     ):
         """``starts``: "all" = every step s in [0, T-1]; "episode" = s = 0 only (whole-episode windows); "consecutive" =
         s = 0, stride, 2 stride, ... < T (an episode cut into windows of ``stride`` decision steps, each of length L =
-        stride + K - 1 so the last chunk's targets reach the next window's first steps)."""
+        stride + K - 1 so the last chunk's targets reach the next window's first steps).
+
+        ``tail``: None = every item has L rows. An int t = an item ends t rows after its last valid step (at most L
+        rows): the rows a batch trimmed to its longest item keeps (``himem.data.collate.trim_collate`` pads the shorter
+        items back with ``pad_item``), so whole-episode items of short episodes are not padded to the store's longest
+        one and converted to floats only to be cut off again."""
         if length < 1:
             raise DataError(f"WindowDataset: length must be >= 1, got {length}")
         self.store, self.cameras, self.L, self.S = store, list(cameras), int(length), int(image_size)
@@ -70,6 +76,9 @@ class WindowDataset(Dataset):
         self.norm = Normalizer(stats)
         self.sources = dict(sources or {})
         self.load_images = load_images
+        if tail is not None and tail < 0:
+            raise DataError(f"WindowDataset: tail must be >= 0 rows (or None), got {tail}")
+        self.tail = tail
         self.episodes = list(store.episode_indices() if episodes is None else episodes)
         if not self.episodes:
             raise DataError(f"store {store.root}: no episodes to sample from; collect some first")
@@ -124,31 +133,55 @@ class WindowDataset(Dataset):
             ep = self._load(i, s, e)
             sl = slice(0, e - s)
         n = e - s
-        inside = np.zeros(self.L, bool)
+        L = self.L if self.tail is None else min(self.L, n + self.tail)  # rows of this item
+        inside = np.zeros(L, bool)
         inside[:n] = True
-        proprio = _pad_rows(ep.proprio[sl], self.L, "edge")
-        action = _pad_rows(ep.action[sl], self.L, "zero")
-        amask = _pad_rows(ep.action_mask[sl], self.L, "zero") & inside
+        proprio = _pad_rows(ep.proprio[sl], L, "edge")
+        action = _pad_rows(ep.action[sl], L, "zero")
+        amask = _pad_rows(ep.action_mask[sl], L, "zero") & inside
         item: dict[str, Any] = {
             C.OBS_PROPRIO: torch.from_numpy(self.norm.normalize(C.PROPRIO, proprio).astype(np.float32)),
             C.ACTIONS: torch.from_numpy((self.norm.normalize(C.ACTION, action) * amask[:, None]).astype(np.float32)),
             C.ACTIONS_MASK: torch.from_numpy(amask),
             C.IN_EPISODE_MASK: torch.from_numpy(inside),
-            C.TIMESTEP: torch.from_numpy(np.minimum(np.arange(s, s + self.L), T - 1)),
+            C.TIMESTEP: torch.from_numpy(np.minimum(np.arange(s, s + L), T - 1)),
             C.EPISODE_INDEX: torch.tensor(i),
             C.EPISODE_LENGTH: torch.tensor(T),
             C.OBS_INSTRUCTION: ep.instruction,
         }
         if self.load_images:
-            views = {c: _pad_rows(ep.images[c][sl], self.L, "edge") for c in self.cameras}  # each (L, H_c, W_c, 3)
+            views = {c: _pad_rows(ep.images[c][sl], L, "edge") for c in self.cameras}  # each (L, H_c, W_c, 3)
             item[C.OBS_IMAGES] = images_to_tensor(views, self.cameras, self.S)  # (L, V, 3, S, S), as at inference
         for key, src in self.sources.items():
             rows = np.asarray(src.read(i, s, e))
-            m = np.zeros(self.L, bool)
-            m[: min(rows.shape[0], self.L)] = True
-            item[key] = torch.from_numpy(_pad_rows(rows.astype(np.float32), self.L, "zero"))
+            m = np.zeros(L, bool)
+            m[: min(rows.shape[0], L)] = True
+            item[key] = torch.from_numpy(_pad_rows(rows.astype(np.float32), L, "zero"))
             item[C.mask_key(key)] = torch.from_numpy(m)
         return item
+
+
+# the rows an item gains when padded: a copy of its last row (observations, and the timestep, which stays at the
+# episode's last step), zeros for everything else (actions, targets, masks)
+EDGE_PADDED = (C.OBS_PROPRIO, C.OBS_IMAGES, C.TIMESTEP)
+
+
+def pad_item(item: dict[str, Any], L: int) -> dict[str, Any]:
+    """An item of ``WindowDataset(tail=...)`` padded to L rows as ``__getitem__`` pads a window: ``EDGE_PADDED`` keys
+    repeat their last row, every other (rows, ...) tensor gets zeros; scalars and strings are kept."""
+    n = item[C.IN_EPISODE_MASK].shape[0]
+    if n >= L:
+        return item
+    out = dict(item)
+    for key, v in item.items():
+        if not torch.is_tensor(v) or v.ndim == 0 or v.shape[0] != n:
+            continue
+        if key in EDGE_PADDED:
+            pad = v[-1:].expand(L - n, *v.shape[1:])
+        else:
+            pad = v.new_zeros((L - n, *v.shape[1:]))
+        out[key] = torch.cat([v, pad], 0)
+    return out
 
 
 class EpochBatches:

@@ -102,10 +102,14 @@ def window_starts(cfg: HiMemConfig) -> str:
     return "consecutive" if cfg.memory.carry_across_windows else "all"
 
 
-def build_dataset(cfg: HiMemConfig, store: EpisodeStore, stats: dict, episodes, sources: dict, load_images: bool = True):
+def build_dataset(cfg: HiMemConfig, store: EpisodeStore, stats: dict, episodes, sources: dict, load_images: bool = True,
+                  trim: bool = False):
+    """The Stage III windows. ``trim``: items end K - 1 rows after their last valid step, the rows ``trim_collate``
+    keeps (what training uses); False: every item has the full window length."""
     return WindowDataset(store, cfg.data.cameras, length=window_length(cfg, store, episodes), image_size=cfg.data.image_size,
                          stats=stats, episodes=episodes, sources=sources, in_memory=cfg.data.in_memory,
-                         starts=window_starts(cfg), stride=cfg.data.window, load_images=load_images)
+                         starts=window_starts(cfg), stride=cfg.data.window, load_images=load_images,
+                         tail=cfg.data.chunk - 1 if trim else None)
 
 
 def batch_order(cfg: HiMemConfig, ds) -> Callable | None:
@@ -192,7 +196,7 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
         feats = FeatureSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, stats, train_eps,
                               tokens=cfg.policy.planner_obs_tokens, progress=progress)
         sources.update(feats.sources())
-    ds = build_dataset(cfg, store, stats, train_eps, sources, load_images=not use_feature_cache(cfg))
+    ds = build_dataset(cfg, store, stats, train_eps, sources, load_images=not use_feature_cache(cfg), trim=True)
     if use_stem_cache(cfg):  # the frozen conv stages run once per frame (on the frames the dataset holds), not per step
         stem = StemSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, cfg.finetune.freeze_conv_stages,
                           train_eps, progress=progress, frames_of=ds.frames,
