@@ -154,7 +154,7 @@ def _cmd(out: Path, *more: str, policy: str = "expert", episodes: int = 4) -> li
             "--tasks", "0", "--episodes", str(episodes), "--videos", "0", "--out", str(out), "--no-progress", *more]
 
 
-def _run(cmd: list[str], timeout: float = 300) -> float:
+def _run(cmd: list[str], timeout: float = 900) -> float:  # a guard against a hang: a Ray cluster's start on 2 loaded cores took > 300 s
     t0 = time.time()
     r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, check=False, timeout=timeout)
     assert r.returncode == 0, r.stderr[-3000:]
