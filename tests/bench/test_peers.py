@@ -349,6 +349,15 @@ def test_tiny_peers_end_to_end_and_resume(tmp_path):
     assert "train_act: done" not in r2.stdout and r2.stdout.count("done already, skipping") >= 3
     again = json.loads((out / "results.json").read_text())
     assert again["tasks"] == res["tasks"] and again["budgets"]["runs"] == res["budgets"]["runs"]
+    # the open-loop check runs on a trained checkpoint and its export: one row per episode, an error per action dim
+    oj = tmp_path / "open_loop.json"
+    r3 = subprocess.run([str(LEROBOT_ENV / "bin" / "python"), str(ROOT / "envs" / "lerobot" / "open_loop_check.py"),
+                         "--policy-dir", str(out / "train" / "act" / "checkpoints" / "last" / "pretrained_model"),
+                         "--dataset", str(out / "lerobot"), "--episodes", "0,1", "--steps", "5", "--json", str(oj)],
+                        capture_output=True, text=True, env=env, cwd=tmp_path, check=False)
+    assert r3.returncode == 0, r3.stdout[-3000:] + r3.stderr[-3000:]
+    ol = json.loads(oj.read_text())
+    assert [e["episode"] for e in ol["episodes"]] == [0, 1] and len(ol["mae"]) == len(ol["mean_action_mae"]) > 0
 
 
 def test_the_served_policys_reply_timeout_comes_from_the_environment(monkeypatch):
