@@ -15,8 +15,6 @@ resumes (evaluation per episode).
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from himem.bench import env_python, run_client
 from himem.config import to_dict
 from himem.config.base import closest
 from himem.data.schema import Episode
@@ -73,20 +72,13 @@ def _say(msg: str) -> None:
 
 
 def _env_python(opts: MetaWorldOptions) -> str:
-    py = Path(opts.env_python)
-    if not py.exists():
-        raise ConfigError(f"--env-python {py}: the Meta-World environment is not built; run `make env-metaworld` "
-                          "(it creates .venv-metaworld with metaworld 3.1.1 and mujoco 3.3.0), or pass its python")
-    return str(py)
+    return env_python(opts.env_python, "Meta-World", "run `make env-metaworld` (it creates .venv-metaworld with "
+                      "metaworld 3.1.1 and mujoco 3.3.0)")
 
 
 def _run_env(opts: MetaWorldOptions, args: list[str]) -> None:
     """``python -m himem.envclients.metaworld ARGS`` in the Meta-World venv (its output streams through)."""
-    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
-    cmd = [_env_python(opts), "-m", "himem.envclients.metaworld", *args, *([] if opts.progress else ["--no-progress"])]
-    r = subprocess.run(cmd, env=env, check=False)
-    if r.returncode != 0:
-        raise DataError(f"the Meta-World client failed (exit {r.returncode}): {' '.join(cmd)}")
+    run_client(_env_python(opts), "himem.envclients.metaworld", args, "Meta-World", opts.progress)
 
 
 def import_demos(demos: Path, store_dir: Path, camera: str) -> dict[str, int]:
