@@ -53,21 +53,23 @@ class Augment:
 
     @property
     def active(self) -> bool:
-        return bool(self.shift or self.brightness or self.contrast or self.saturation or self.hue)
+        return bool(self.shift) or self.colour
 
     @property
     def colour(self) -> bool:
         return bool(self.brightness or self.contrast or self.saturation or self.hue)
 
     def __call__(self, images: Tensor, generator: torch.Generator) -> Tensor:
-        """images (B, T, V, 3, H, W) or (B, V, 3, H, W) in [0, 1] -> the same shape, augmented per (sequence, view)."""
+        """images (B, T, V, 3, H, W) or (B, V, 3, H, W) in [0, 1] -> the same shape, augmented per (sequence, view).
+
+        The parameters are drawn from ``generator`` (a CPU generator) and moved to the images' device, so the same
+        generator state gives the same augmentation on any device."""
         squeeze = images.ndim == 5
         x = images[:, None] if squeeze else images
         if x.ndim != 6 or x.shape[3] != 3:
             raise DataError(f"Augment: images must be (B, T, V, 3, H, W) or (B, V, 3, H, W), got {tuple(images.shape)}")
         B, T, V, _, H, W = x.shape
         x = x.permute(0, 2, 1, 3, 4, 5).reshape(B * V, T, 3, H, W).float()  # (N, T, 3, H, W), N = B*V
-        N = B * V
         if self.shift:
             x = _shift(x, self.shift, generator)
         if self.colour:
@@ -80,7 +82,7 @@ class Augment:
         N = x.shape[0]
 
         def u(r: float) -> Tensor:  # (N, 1, 1, 1, 1) factor in [1 - r, 1 + r]
-            return (1 + r * (2 * torch.rand(N, generator=g) - 1)).reshape(N, 1, 1, 1, 1)
+            return (1 + r * (2 * torch.rand(N, generator=g) - 1)).reshape(N, 1, 1, 1, 1).to(x)
 
         luma = _LUMA.to(x)[None, None, :, None, None]  # (1, 1, 3, 1, 1)
         if self.brightness:
@@ -106,11 +108,12 @@ def _shift(x: Tensor, pad: int, g: torch.Generator) -> Tensor:
     """x (N, T, 3, H, W) -> the same, each of the N sequences moved by one random integer offset in [-pad, pad]^2."""
     N, T, _, H, W = x.shape
     p = F.pad(x.reshape(N, T * 3, H, W), (pad, pad, pad, pad), mode="replicate")  # (N, T*3, H+2p, W+2p)
-    oy = torch.randint(0, 2 * pad + 1, (N,), generator=g)
-    ox = torch.randint(0, 2 * pad + 1, (N,), generator=g)
-    rows = (oy[:, None] + torch.arange(H))[:, :, None]  # (N, H, 1)
-    cols = (ox[:, None] + torch.arange(W))[:, None, :]  # (N, 1, W)
-    out = p[torch.arange(N)[:, None, None], :, rows, cols]  # (N, H, W, T*3)
+    dev = x.device
+    oy = torch.randint(0, 2 * pad + 1, (N,), generator=g).to(dev)
+    ox = torch.randint(0, 2 * pad + 1, (N,), generator=g).to(dev)
+    rows = (oy[:, None] + torch.arange(H, device=dev))[:, :, None]  # (N, H, 1)
+    cols = (ox[:, None] + torch.arange(W, device=dev))[:, None, :]  # (N, 1, W)
+    out = p[torch.arange(N, device=dev)[:, None, None], :, rows, cols]  # (N, H, W, T*3)
     return out.permute(0, 3, 1, 2).reshape(N, T, 3, H, W)
 
 
@@ -124,8 +127,7 @@ def batch_transform(aug: Augment, seed: int) -> Callable[..., dict]:
                             "from the frames cannot be augmented); set the data.aug_* fields to 0")
         key = hashlib.blake2b(f"{int(seed)},{int(step)},{int(micro)},{int(rank)}".encode(), digest_size=8).digest()
         g = torch.Generator().manual_seed(int.from_bytes(key, "little") >> 1)
-        images = batch[C.OBS_IMAGES]
-        return {**batch, C.OBS_IMAGES: aug(images.cpu(), g).to(images.device)}
+        return {**batch, C.OBS_IMAGES: aug(batch[C.OBS_IMAGES], g)}
 
     return apply
 
