@@ -242,9 +242,9 @@ class _ChunkFiles:
     """One array of an episode read straight from its chunk files, for the layout this store writes: zarr v3, a
     regular grid chunked in time only, the default ``c/<j>/0/...`` chunk keys, and the codecs bytes (little-endian)
     + blosc. ``shape``, ``chunks`` and ``[start:stop]`` as a zarr array (a missing chunk file reads as the fill value,
-    as zarr reads it). Reading this way skips zarr's async machinery, ~3 ms a call on the CPU, which is most of the
-    cost of reading a small episode (two cameras of 32 px frames, ~100 steps); ``_EpisodeGroup`` uses zarr for
-    anything else."""
+    as zarr reads it). Reading this way skips zarr's async machinery, which is most of the cost of reading a small
+    episode (two cameras of 32 px frames, ~30 steps: 7.2 ms through zarr, 0.7 ms here, ``benchmarks/bench_store_read.py``);
+    ``_EpisodeGroup`` uses zarr for anything else."""
 
     def __init__(self, path: Path, shape: tuple[int, ...], chunks: tuple[int, ...], dtype: np.dtype, fill):
         self.path, self.shape, self.chunks, self.dtype, self.fill = path, shape, chunks, dtype, fill
