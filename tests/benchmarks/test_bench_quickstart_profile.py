@@ -140,8 +140,11 @@ def test_py_spy_samples_a_training_step(tmp_path):
             "opt = torch.optim.Adam(m.parameters())\nx = torch.randn(512, 256)\n"
             "for _ in range(150):\n    loss = m(x).pow(2).mean(); opt.zero_grad(); loss.backward(); opt.step()\n")
     raw = tmp_path / "raw.txt"
-    subprocess.run([exe, "record", "--rate", "100", "--format", "raw", "--output", str(raw), "--",
-                    sys.executable, "-c", code], check=True, capture_output=True, timeout=300)
+    r = subprocess.run([exe, "record", "--rate", "100", "--format", "raw", "--output", str(raw), "--",
+                        sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, (f"py-spy record exited {r.returncode}; it reads its child's memory through ptrace, which "
+                               "a kernel.yama.ptrace_scope of 2 or 3, or a container's seccomp profile, forbids (run "
+                               f"the tests with ptrace allowed, e.g. docker --cap-add SYS_PTRACE):\n{r.stderr[-2000:]}")
     samples = P.parse_raw(raw.read_text())
     acts = {P.activity_of(s.frames) for s in samples if not P.is_wait(s.frames)}
     assert {"forward", "backward"} <= acts, acts
