@@ -44,7 +44,7 @@ test-fast:
 	$(PY) -m pytest -q -m "not slow and not dist"
 
 lint:
-	$(PY) -m ruff check src tests benchmarks
+	$(PY) -m ruff check src tests benchmarks envs
 
 # Meta-World in its own venv (its simulator pins: metaworld 3.1.1, mujoco 3.3.0), with himem's torch-free client
 # (--no-deps: no torch, no main-environment mujoco). `himem bench metaworld` drives it.

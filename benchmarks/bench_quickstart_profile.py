@@ -41,7 +41,7 @@ import subprocess
 import sys
 import time
 from collections import Counter, defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 from pathlib import Path
 
@@ -120,9 +120,7 @@ def is_wait(frames: list[Frame]) -> bool:
         return True
     func, file = frames[-1]
     name = func.rsplit(".", 1)[-1]
-    if _in(file, *_STDLIB_WAIT_FILES) and (name in _WAITS or name == "_worker" or name.startswith("_wait")):
-        return True
-    return False
+    return bool(_in(file, *_STDLIB_WAIT_FILES) and (name in _WAITS or name == "_worker" or name.startswith("_wait")))
 
 
 # (activity, rule): the innermost frame a rule matches names the activity
@@ -331,7 +329,7 @@ def print_tables(r: dict) -> None:
     ph = r["phases_wall_s"]
     total = sum(v for v in ph.values() if v)
     print(f"\nphases (wall clock; {r['machine']['cores']} cores, {r['machine']['cpu']})")
-    print(f"| phase | wall s | share |\n|---|---:|---:|")
+    print("| phase | wall s | share |\n|---|---:|---:|")
     for p, v in ph.items():
         if v is not None:
             print(f"| {p} | {v:.0f} | {100 * v / max(total, 1e-9):.0f}% |")

@@ -54,7 +54,7 @@ def test_colour_jitter_is_one_draw_per_sequence_and_view():
             assert torch.allclose(vals, vals[0].expand_as(vals), atol=1e-4)  # one factor for all steps
             assert 0.6 - 1e-4 <= float(vals[0]) <= 1.4 + 1e-4
     # hue keeps the luma; saturation and contrast stay in [0, 1]
-    luma = lambda t: torch.einsum("c,btvchw->btvhw", _RGB2YIQ[0], t)  # noqa: E731
+    luma = lambda t: torch.einsum("c,btvchw->btvhw", _RGB2YIQ[0], t)
     mild = x * 0.2 + 0.4  # colours whose rotated chroma stays inside [0, 1] (nothing clamps)
     z = Augment(hue=0.5)(mild, torch.Generator().manual_seed(0))
     assert torch.allclose(luma(z), luma(mild), atol=1e-4) and not torch.allclose(z, mild, atol=1e-3)

@@ -205,7 +205,7 @@ def test_policy_pretraining_sees_augmented_frames(setup, monkeypatch):
 
     from himem.stages import stage2
 
-    cfg, run, store = setup
+    cfg, run, _store = setup
     got = []
     forward = LatentPolicy.forward
 
