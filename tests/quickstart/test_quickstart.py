@@ -140,6 +140,8 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
         assert all(0.0 <= v <= 1.0 for v in t["success"].values()) and t["episodes"] == 1
     assert res["tasks"]["observe_and_pick_up"]["memory"] == "M1" and res["tasks"]["pick_place"]["memory"] == "markov"
     assert res["wall_seconds"] > 0 and res["config"]["preset"] == "tiny"
+    m = res["machine"]  # what decides the floats: the CPU, torch's kernel set, the threads
+    assert m["cores"] >= 1 and m["torch_cpu_capability"] and m["torch"].startswith("2.") and m["cpu"]
     cs = res["tasks"]["observe_and_pick_up"]["cue_swap"]  # the memory task gets the cue-swap test, the Markov one not
     assert set(cs) == set(res["tasks"]["observe_and_pick_up"]["success"]) and "cue_swap" not in res["tasks"]["pick_place"]
     assert all(c["layouts"] == 1 and 0 < c["cue_blind_bound"] <= 1 / 3 for c in cs.values())
@@ -147,6 +149,7 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
     assert "cue swap" in text
     cfg = res["config"]
     assert f"Stage III {cfg['train3']['steps']} ({cfg['memory']['teacher_warmup_steps']} teacher-forced); budget scale 1." in text
+    assert f"cores of {m['cpu']} (torch {m['torch']}, CPU kernels {m['torch_cpu_capability']})" in text
     assert "| observe_and_pick_up | M1 |" in text and (tmp_path / "qs" / "plots" / "success.png").exists()
     assert list((tmp_path / "qs" / "videos").rglob("*.mp4"))
     assert (tmp_path / "qs" / "run_no_stage2" / "stage3").exists() and (tmp_path / "qs" / "run" / "stage3_no_memory").exists()

@@ -193,7 +193,9 @@ def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[s
     atomic_write_text(out_dir / "results.json", json.dumps(results, indent=2))
     plot = plot_success(results, out_dir / "plots" / "success.png")
     lines = ["# HiMem-WAM quickstart report", ""]
-    lines += [f"Wall time: {results['wall_seconds'] / 60:.1f} min. Config preset: `{results['config'].get('preset', '?')}`.", ""]
+    m = results.get("machine") or {}
+    on = f" on {m['cores']} cores of {m['cpu']} (torch {m['torch']}, CPU kernels {m['torch_cpu_capability']})" if m else ""
+    lines += [f"Wall time: {results['wall_seconds'] / 60:.1f} min{on}. Config preset: `{results['config'].get('preset', '?')}`.", ""]
     lines += [training_steps_line(results), ""]
     lines += ["## Closed-loop success", "", results_table(results), "", f"![success per task and method]({plot.relative_to(out_dir)})", ""]
     st = seeds_table(results)

@@ -476,6 +476,7 @@ def _run_one(opts: QuickstartOptions) -> tuple[Path, dict[str, Any], dict[str, l
     """One training seed's run, every step (skipping finished ones): (report, results, media, notes)."""
     # lazy: the suite needs the sim extra; `himem bench metaworld` builds a Pipeline without it
     from himem.envs import TASKS
+    from himem.train.seed import numerics_info  # lazy: torch
 
     p = Pipeline(opts)
     p.check_same_experiment()
@@ -489,7 +490,7 @@ def _run_one(opts: QuickstartOptions) -> tuple[Path, dict[str, Any], dict[str, l
     wall = p.wall_seconds()
     results: dict[str, Any] = {"tasks": {}, "wall_seconds": wall, "config": to_dict(p.cfg),
                                "quickstart": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(opts).items()},
-                               "step_seconds": p.timings}
+                               "step_seconds": p.timings, "machine": numerics_info()}
     media: dict[str, list[str]] = {"Rollout videos": [], "Memory-write timelines": [], "Skill segmentation": []}
     demos_in_store = EpisodeStore(p.data).task_counts()  # what was trained on (a resumed run keeps its old store)
     for task, per in evals.items():
