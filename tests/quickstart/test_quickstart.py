@@ -150,6 +150,7 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
     cfg = res["config"]
     assert f"Stage III {cfg['train3']['steps']} ({cfg['memory']['teacher_warmup_steps']} teacher-forced); budget scale 1." in text
     assert f"cores of {m['cpu']} (torch {m['torch']}, CPU kernels {m['torch_cpu_capability']})" in text
+    assert "One training seed (config `seed` 0)" in text and "--seeds 3" in text  # the default says it is one seed
     assert "| observe_and_pick_up | M1 |" in text and (tmp_path / "qs" / "plots" / "success.png").exists()
     assert list((tmp_path / "qs" / "videos").rglob("*.mp4"))
     assert (tmp_path / "qs" / "run_no_stage2" / "stage3").exists() and (tmp_path / "qs" / "run" / "stage3_no_memory").exists()
@@ -522,6 +523,7 @@ def test_tiny_quickstart_over_two_seeds(tmp_path):
     assert st["per_seed"] == [res["tasks"]["observe_and_pick_up"]["success"]["himem"],
                               r1["tasks"]["observe_and_pick_up"]["success"]["himem"]]
     assert res["seeds"]["n"] == 2 and "## Over 2 training seeds" in report.read_text()
+    assert "One training seed" not in report.read_text()
     # a second invocation resumes every seed: nothing is retrained, the summary is the same
     run_quickstart(opts)
     assert json.loads((tmp_path / "qs" / "results.json").read_text())["seeds"] == res["seeds"]
