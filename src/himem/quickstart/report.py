@@ -199,15 +199,15 @@ def write_report(out_dir: Path, results: dict[str, Any], media: dict[str, list[s
     lines += [training_steps_line(results), ""]
     lines += ["## Closed-loop success", "", results_table(results), "", f"![success per task and method]({plot.relative_to(out_dir)})", ""]
     st = seeds_table(results)
-    if not st:
-        lines += [(f"One training seed (config `seed` {results['config'].get('seed', 0)}): another seed trains a different "
-                   "policy. `himem quickstart --seeds 3` retrains the whole method with two more seeds and reports the "
-                   "mean and range over seeds (docs/quickstart.md)."), ""]
     if st:
         lines += [f"## Over {results['seeds']['n']} training seeds", "",
                   ("Each seed is the whole training (Stage I to III) with config seed k, on the same demonstrations and "
                    "evaluation seeds; the table above is seed 0. Cells: mean success over the seeds [lowest-highest "
                    "seed]; a memory type's mean is taken per seed, then over seeds."), "", st, ""]
+    else:
+        lines += [(f"One training seed (config `seed` {results['config'].get('seed', 0)}): another seed trains a different "
+                   "policy. `himem quickstart --seeds 3` retrains the whole method with two more seeds and reports the "
+                   "mean and range over seeds (docs/quickstart.md)."), ""]
     adds = additions_table(results)
     if adds:
         lines += ["## The paper's method and our additions", "",

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import os
+import platform
 import random
 
 import numpy as np
@@ -20,12 +22,9 @@ NUMERICS_ENV = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "ONEDNN_MAX_CPU_ISA", "OMP_NU
 
 def numerics_info() -> dict:
     """What decides whether two runs with the same seeds compute the same floats: the CPU, torch and its kernel
-    set, the thread count and the environment variables that change the kernels. Two machines with the same
-    values here give the same numbers; a CPU with another instruction set (e.g. AVX2 against AVX-512) runs other
+    set, the thread count and the environment variables that change the kernels. Runs with the same values here
+    have given the same numbers; a CPU with another instruction set (e.g. AVX2 against AVX-512) runs other
     kernels, whose rounding differs, and a training run then diverges from there (docs/quickstart.md)."""
-    import os
-    import platform
-
     cpu = ""
     try:
         with open("/proc/cpuinfo") as f:
