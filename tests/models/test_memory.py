@@ -12,11 +12,13 @@ from himem.models.memory import GatedMemory, gate_loss, masked_mean_pool
 D, DH, DL, DM = 16, 4, 6, 8
 
 
-def make(n_max=4, seed=0):
+def make(n_max=4, seed=0, null_slot=False):
     torch.manual_seed(seed)
-    cfg = MemoryConfig(token_dim=DM, max_tokens=n_max, heads=2, attn_dim=8, gate_hidden=16)
+    cfg = MemoryConfig(token_dim=DM, max_tokens=n_max, heads=2, attn_dim=8, gate_hidden=16, null_slot=null_slot)
     m = GatedMemory(cfg, D, DH, DL)
     torch.nn.init.normal_(m.w_m.weight, std=0.3)  # W_m starts at 0; make the read visible in x~
+    if null_slot:
+        torch.nn.init.normal_(m.null_key, std=1.0)  # starts at 0; a key of its own makes the test see it
     return m
 
 
@@ -32,8 +34,9 @@ def run_sequential(m, x, g, w):
     return {k: stack(k) for k in ("c_m", "alpha_r", "x_tilde", "bank_size")}, st, torch.stack(sizes, 1)
 
 
-def test_empty_bank_reads_zero():
-    m = make()
+@pytest.mark.parametrize("null_slot", [False, True])
+def test_empty_bank_reads_zero(null_slot):
+    m = make(null_slot=null_slot)
     x = torch.randn(3, 7, D)
     r = m.read_parallel(x, torch.randn(3, 7, DM), torch.zeros(3, 7, dtype=torch.bool))
     assert torch.equal(r.c_m, torch.zeros_like(r.c_m))
@@ -47,9 +50,10 @@ def test_empty_bank_reads_zero():
     assert torch.equal(r.c_m[:, 0], torch.zeros(3, D)) and r.c_m[:, 1].abs().sum() > 0
 
 
+@pytest.mark.parametrize("null_slot", [False, True])
 @pytest.mark.parametrize("n_max", [1, 2, 4, 64])
-def test_parallel_equals_sequential_with_compression(n_max):
-    m = make(n_max, seed=n_max)
+def test_parallel_equals_sequential_with_compression(n_max, null_slot):
+    m = make(n_max, seed=n_max, null_slot=null_slot)
     B, T = 3, 40
     x, g = torch.randn(B, T, D), torch.randn(B, T, DM)
     w = torch.rand(B, T, generator=torch.Generator().manual_seed(1)) < 0.5
@@ -64,11 +68,12 @@ def test_parallel_equals_sequential_with_compression(n_max):
     assert int(sizes.max()) <= n_max
 
 
+@pytest.mark.parametrize("null_slot", [False, True])
 @pytest.mark.parametrize("n_max", [1, 3, 64])
-def test_windows_read_from_the_carried_bank_as_the_whole_sequence_does(n_max):
+def test_windows_read_from_the_carried_bank_as_the_whole_sequence_does(n_max, null_slot):
     """memory.carry_across_windows: three windows, each starting from the bank the previous one ended with (state_after),
     read what one pass over the whole sequence reads, and end with the bank the step-by-step writes leave."""
-    m = make(n_max, seed=n_max)
+    m = make(n_max, seed=n_max, null_slot=null_slot)
     B, T, W = 3, 30, 10
     x, g = torch.randn(B, T, D), torch.randn(B, T, DM)
     w = torch.rand(B, T, generator=torch.Generator().manual_seed(2)) < 0.5
@@ -94,6 +99,23 @@ def test_windows_read_from_the_carried_bank_as_the_whole_sequence_does(n_max):
     kept = state.keep_rows(torch.tensor([True, False, True]))
     assert int(kept.count[1]) == 0 and int(kept.evicted[1]) == 0 and torch.equal(kept.tokens[1], torch.zeros_like(kept.tokens[1]))
     assert torch.equal(kept.tokens[0], state.tokens[0]) and torch.equal(kept.count[2], state.count[2])
+
+
+def test_null_slot_lets_the_read_count_identical_tokens():
+    """memory.null_slot: with k copies of one token in the bank, the paper's softmax read gives the same c^m for every
+    k (a convex mix of equal values); with the null slot, |c^m| grows with k, so the read can tell 1 press from 4."""
+    B, T = 1, 6
+    x = torch.randn(1, 1, D).expand(B, T, D).contiguous()  # the same query at every step
+    g = torch.randn(1, 1, DM).expand(B, T, DM).contiguous()  # the same token written at every step
+    w = torch.ones(B, T, dtype=torch.bool)
+    for null_slot in (False, True):
+        m = make(n_max=8, null_slot=null_slot)
+        c = m.read_parallel(x, g, w).c_m[0, 1:]  # (T-1, D): the bank holds 1, 2, ..., T-1 copies
+        norms = c.norm(dim=-1)
+        if null_slot:
+            assert bool((norms[1:] > norms[:-1] + 1e-4).all()), norms  # strictly more retrieved with every copy
+        else:
+            torch.testing.assert_close(c, c[:1].expand_as(c))  # one copy reads as much as five
 
 
 def test_bank_grows_only_on_writes_and_compresses_to_summary():

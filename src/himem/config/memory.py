@@ -36,6 +36,10 @@ class MemoryConfig:
     spatial_read: int = 0  # Q memory-conditioned queries over the current frame's spatial map (policy.spatial_stage); their
     #                        readout joins x~ under the read gate: x~ = x + alpha^r (W_m c^m + S(map, c^m)). 0 = off (the
     #                        paper's read). Lets a remembered cue be matched against what is visible (models/memory.py)
+    null_slot: bool = False  # one learned key per head with a zero value beside the bank's slots (the softmax runs over
+    #                          N + 1): the mass retrieval puts on matching tokens then grows with their number, so c^m
+    #                          can count events (n presses). False = the paper's Attn(W_q x, W_k M, W_v M) over M alone,
+    #                          a convex mix that is the same for one matching token as for four. c^m stays 0 on an empty bank
 
     def __post_init__(self):
         check(self.token_dim >= 1, "memory.token_dim", f"expected >= 1, got {self.token_dim}")

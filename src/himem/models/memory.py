@@ -9,6 +9,11 @@ The bank M_t is a set of at most N_max continuous skill-level tokens. At step t:
     gamma_t = Gamma_psi(x~_t, z^h_t, Pool(Z^l))         candidate token
     M_{t+1} = U_psi(M_t, gamma_t) if write_t else M_t   (write_t = alpha^w > eta, or b_bar_t in warmup)
 
+``memory.null_slot`` (our option; off in every preset) adds one learned key per head whose value is 0 to the slots the
+softmax runs over. The paper's retrieval is a convex mix, so one copy of a token reads as much as four; with the null
+slot the weight on matching tokens is n e^s / (e^s0 + n e^s), which grows with their number n, so c^m can carry a
+count. c^m stays exactly 0 on an empty bank (all weight on the null slot).
+
 Two ways to run it, which agree (tested):
 
 * ``step()``-style (``read_step`` / ``write_step`` on a ``MemoryState``): one step at a time, for inference.
@@ -156,6 +161,8 @@ class GatedMemory(nn.Module):
         self.k = nn.Linear(cfg.token_dim, cfg.attn_dim)  # W_k
         self.v = nn.Linear(cfg.token_dim, state_dim)  # W_v
         self.summary_embed = nn.Parameter(torch.zeros(cfg.token_dim))  # tags the summary slot
+        # memory.null_slot: a key per head whose value is 0; retrieval's softmax counts it beside the bank's slots
+        self.null_key = nn.Parameter(torch.zeros(cfg.heads, self.dh)) if cfg.null_slot else None
         self.read_gate = _mlp(2 * state_dim, cfg.gate_hidden, 1)  # G_r(x_t, c^m_t)
         self.w_m = nn.Linear(state_dim, state_dim, bias=False)  # W_m
         self.write_gate = _mlp(state_dim + skill_dim + 1, cfg.gate_hidden, 1)  # G_w(x~_t, z^h_t, b_t)
@@ -170,6 +177,16 @@ class GatedMemory(nn.Module):
         alpha_r = torch.sigmoid(self.read_gate(torch.cat([x, c_m], -1)).squeeze(-1))  # (..., )
         x_tilde = x + alpha_r.unsqueeze(-1) * self.w_m(c_m)  # c_m = 0 on an empty bank, so x~ = x there
         return alpha_r, x_tilde
+
+    @staticmethod
+    def _retrieval_probs(logits: Tensor, mask: Tensor, null_logit: Tensor | None) -> Tensor:
+        """Attention weights over the slots (..., S) under mask; 0 on a row with no valid slot. With ``null_logit``
+        (...,) the softmax also counts the null slot, whose weight is dropped (its value is 0)."""
+        logits = logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
+        if null_logit is None:
+            return torch.softmax(logits, -1) * mask
+        probs = torch.softmax(torch.cat([logits, null_logit.unsqueeze(-1)], -1), -1)[..., :-1]
+        return probs * mask
 
     def write_logit(self, x_tilde: Tensor, z_h: Tensor, b_hat: Tensor) -> Tensor:
         """Pre-sigmoid write gate G_w(x~_t, z^h_t, b_t): (..., D), (..., D_h), (...) -> (...)."""
@@ -236,7 +253,8 @@ class GatedMemory(nn.Module):
         logits_sum = torch.einsum("bthd,bthd->bht", q, ks).unsqueeze(-1) * scale  # (B, H, T, 1)
         logits = torch.cat([logits_raw, logits_sum], -1)  # (B, H, T, S+1)
         mask = torch.cat([raw, has_summary.unsqueeze(-1)], -1).unsqueeze(1)  # (B, 1, T, S+1)
-        probs = torch.softmax(logits.masked_fill(~mask, torch.finfo(logits.dtype).min), -1) * mask  # 0 on empty rows
+        probs = self._retrieval_probs(logits, mask, torch.einsum("bthd,hd->bht", q, self.null_key) * scale
+                                      if self.null_key is not None else None)  # (B, H, T, S+1)
         out = torch.einsum("bhts,bshd->bthd", probs[..., :S], v) + probs[..., S].permute(0, 2, 1).unsqueeze(-1) * vs
         c_m = out.reshape(B, T, self.d)  # (B, T, D)
         bank_size = raw.sum(-1) + has_summary.long()  # (B, T)
@@ -297,7 +315,8 @@ class GatedMemory(nn.Module):
         v = self.v(slots).view(B, n, self.h, self.dv)  # (B, N, H, dv)
         logits = torch.einsum("bhd,bnhd->bhn", q, k) / math.sqrt(self.dh)  # (B, H, N)
         m = valid.unsqueeze(1)  # (B, 1, N)
-        probs = torch.softmax(logits.masked_fill(~m, torch.finfo(logits.dtype).min), -1) * m
+        probs = self._retrieval_probs(logits, m, torch.einsum("bhd,hd->bh", q, self.null_key) / math.sqrt(self.dh)
+                                      if self.null_key is not None else None)  # (B, H, N)
         c_m = torch.einsum("bhn,bnhd->bhd", probs, v).reshape(B, self.d)  # (B, D)
         alpha_r, x_tilde = self._gate_read(x, c_m)
         return MemoryRead(c_m=c_m, alpha_r=alpha_r, x_tilde=x_tilde, bank_size=state.count.clone())
