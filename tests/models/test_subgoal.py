@@ -85,3 +85,51 @@ def test_no_memory_ablation_gets_the_same_subgoal_loss():
     m = make_model(cfg)
     _, metrics = m(_batch(cfg))
     assert m.memory is None and metrics["loss/subgoal"] > 0
+
+
+def test_horizon_targets_match_a_loop_reference():
+    """subgoal.horizons: the position h steps ahead; the episode's last one past its end; masked past the window's end."""
+    from himem.models.subgoal import horizon_targets
+
+    g = torch.Generator().manual_seed(0)
+    B, L, W, P = 3, 20, 16, 2
+    pos = torch.randn(B, L, P, generator=g)
+    valid = torch.ones(B, L, dtype=torch.bool)
+    valid[1, 12:] = False  # row 1's episode ends at step 11, inside the window; rows 0 and 2 go on past it
+    hs = [1, 4, 9]
+    tgt, mask = horizon_targets(pos, valid, W, hs)
+    assert tgt.shape == (B, W, 3, P) and mask.shape == (B, W, 3)
+    for b in range(B):
+        last = int(valid[b].nonzero().max())
+        for t in range(W):
+            for j, h in enumerate(hs):
+                if not valid[b, t]:
+                    assert not mask[b, t, j]
+                elif t + h <= last:
+                    assert mask[b, t, j]
+                    torch.testing.assert_close(tgt[b, t, j], pos[b, t + h])
+                elif b == 1:  # the episode ended: the arm stays at its last step
+                    assert mask[b, t, j]
+                    torch.testing.assert_close(tgt[b, t, j], pos[b, last])
+                else:  # the window ends before t + h: unknown
+                    assert not mask[b, t, j]
+
+
+def test_horizon_loss_falls_and_reaches_the_memory_without_gripper_events():
+    cfg = tiny_cfg(teacher_warmup_steps=1000, subgoal={"events": 0, "horizons": [2, 5], "position_dims": [0, 1, 2]})
+    m = make_model(cfg)
+    torch.nn.init.normal_(m.memory.w_m.weight, std=0.5)
+    assert m.subgoal is None and m.subgoal_horizon is not None
+    b = make_batch(cfg, B=2, L=24)
+    _, metrics = m(b)
+    assert metrics["loss/subgoal_horizon"] > 0 and "loss/subgoal" not in metrics
+    out, tg, _ = m.run_parallel(b)
+    l_h = ((m.subgoal_horizon(out.x_tilde) - tg["sub_h"]).pow(2).mean(-1) * tg["sub_h_mask"]).sum()
+    l_h.backward()
+    named = dict(m.named_parameters())
+    for name in ("subgoal_horizon.net.0.weight", "memory.w_m.weight", "memory.token_net.0.weight", "encoder.img.weight"):
+        assert named[name].grad is not None and named[name].grad.abs().sum() > 0, name
+    losses = fit(m, b, 80, "loss/subgoal_horizon")
+    assert losses[-1] < 0.5 * losses[0]
+    with pytest.raises(ConfigError, match="subgoal.horizons"):
+        tiny_cfg(subgoal={"horizons": [0, 4]})

@@ -60,7 +60,7 @@ from himem.models.executor import Executor
 from himem.models.latent_loss import LatentTargets, latent_losses, latent_targets
 from himem.models.memory import GatedMemory, MemorySpatialRead, MemoryState, gate_loss, masked_mean_pool
 from himem.models.planner import build_planner
-from himem.models.subgoal import SubgoalHead, batch_targets, check_dims
+from himem.models.subgoal import SubgoalHead, batch_targets, check_dims, horizon_targets
 
 
 @dataclass
@@ -145,6 +145,11 @@ class HiMemWAM(nn.Module):
             sg = cfg.subgoal
             check_dims(sg, spec.action_dim, spec.proprio_dim)  # fail at build time, not at the first batch
             self.subgoal = SubgoalHead(d, sg.events, len(sg.position_dims), cfg.memory.gate_hidden)
+        self.subgoal_horizon = None  # G_h(x~_t): positions h steps ahead (subgoal.horizons; Stage III only)
+        if cfg.subgoal.horizons:
+            sg = cfg.subgoal
+            check_dims(sg, spec.action_dim, spec.proprio_dim)
+            self.subgoal_horizon = SubgoalHead(d, len(sg.horizons), len(sg.position_dims), cfg.memory.gate_hidden)
         self.register_buffer("model_spec", spec.as_tensor())  # persisted: rebuild without the store
         if cfg.finetune.freeze_encoder:
             self.encoder.requires_grad_(False)  # the Trainer optimizes only parameters that require grad
@@ -243,6 +248,11 @@ class HiMemWAM(nn.Module):
             _require(batch, C.OBS_PROPRIO, "proprio (the subgoal targets' positions)")
             sub_t, sub_m = batch_targets(batch, self.cfg.subgoal, W, inside)  # (B, W, J, P), (B, W, J)
             sub = {"sub": sub_t, "sub_mask": sub_m}
+        if self.subgoal_horizon is not None:  # positions h steps after t (models/subgoal.py)
+            _require(batch, C.OBS_PROPRIO, "proprio (the subgoal targets' positions)")
+            pos = batch[C.OBS_PROPRIO][..., self.cfg.subgoal.position_dims].float()
+            hor_t, hor_m = horizon_targets(pos, inside, W, self.cfg.subgoal.horizons)  # (B, W, H, P), (B, W, H)
+            sub |= {"sub_h": hor_t, "sub_h_mask": hor_m}
         return sub | vars(lat) | {
             "W": W,
             "obs": {k: batch[k][:, :W] for k in (C.OBS_IMAGES, C.OBS_PROPRIO, C.OBS_FEATURES, C.OBS_FEATURE_TOKENS, C.OBS_CONV_STEM)
@@ -354,6 +364,10 @@ class HiMemWAM(nn.Module):
             l_sub = masked_mean((self.subgoal(out.x_tilde) - tg["sub"]).pow(2).mean(-1), tg["sub_mask"])  # (B,W,J) -> ()
             loss = loss + m.subgoal_weight * l_sub
             metrics["loss/subgoal"] = l_sub.detach()
+        if self.subgoal_horizon is not None:
+            l_hor = masked_mean((self.subgoal_horizon(out.x_tilde) - tg["sub_h"]).pow(2).mean(-1), tg["sub_h_mask"])
+            loss = loss + m.subgoal_weight * l_hor
+            metrics["loss/subgoal_horizon"] = l_hor.detach()
         if self.memory is not None:
             l_gate, gm = gate_loss(out.write_logit, out.alpha_r, tg["b"], tg["b_mask"], tg["step"], m.lambda_r, m.lambda_w,
                                    pos_weight=m.gate_pos_weight)

@@ -65,14 +65,37 @@ def subgoal_targets(events: Tensor, position: Tensor, W: int, J: int) -> tuple[T
     return tgt, mask
 
 
+def horizon_targets(position: Tensor, valid: Tensor, W: int, horizons: list[int]) -> tuple[Tensor, Tensor]:
+    """Positions h steps after each decision step (``subgoal.horizons``).
+
+    position (B, L, P), valid (B, L) (the steps inside the episode, a prefix of the window) -> targets (B, W, H, P),
+    mask (B, W, H). Where t + h is past the episode's last step the target is that last step (the arm stays where the
+    episode ended); where it is past the window's end while the episode goes on, the target is unknown and masked.
+    """
+    B, L, _ = position.shape
+    steps = torch.arange(L, device=position.device)
+    last = torch.where(valid, steps, torch.zeros_like(steps)).amax(1)  # (B,) the episode's last step in the window
+    ends_inside = ~valid[:, -1]  # (B,) the episode ends before the window does
+    h = torch.as_tensor(horizons, device=position.device)  # (H,)
+    idx = steps[:W, None] + h  # (W, H)
+    past = idx[None] > last[:, None, None]  # (B, W, H)
+    mask = valid[:, :W, None] & (~past | ends_inside[:, None, None])  # (B, W, H)
+    idx = torch.minimum(idx[None], last[:, None, None])  # (B, W, H), <= last <= L - 1
+    tgt = position.gather(1, idx.reshape(B, -1, 1).expand(-1, -1, position.shape[-1])).reshape(B, W, len(horizons), -1)
+    return tgt, mask
+
+
 def check_dims(scfg: SubgoalConfig, action_dim: int, proprio_dim: int) -> None:
-    """subgoal.gripper_dims / position_dims must index the store's action / proprio vectors (a one-line ConfigError)."""
-    for name, dims, n, what in (("gripper_dims", scfg.gripper_dims, action_dim, "action"),
-                                ("position_dims", scfg.position_dims, proprio_dim, "proprio")):
+    """subgoal.gripper_dims (with events) / position_dims must index the store's action / proprio vectors (a one-line
+    ConfigError)."""
+    checks = [("position_dims", scfg.position_dims, proprio_dim, "proprio")]
+    if scfg.events > 0:
+        checks.insert(0, ("gripper_dims", scfg.gripper_dims, action_dim, "action"))
+    for name, dims, n, what in checks:
         if max(dims) >= n:
             raise ConfigError(f"subgoal.{name}: index {max(dims)} is out of range for the store's {n}-dim {what}; "
                               f"set subgoal.{name} to the {what} dims of the gripper command / end-effector position "
-                              f"(or subgoal.events=0)")
+                              f"(or subgoal.events=0 subgoal.horizons=[])")
 
 
 def batch_targets(batch: dict, scfg: SubgoalConfig, W: int, valid: Tensor) -> tuple[Tensor, Tensor]:

@@ -1,0 +1,51 @@
+"""benchmarks/probes/cue_probe.py's linear probe scores what features hold and nothing else; cue_frames.py renders
+one row per cue value, and the rows differ where the cue is drawn."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / "probes" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_probe_finds_a_linearly_coded_cue_and_not_a_missing_one():
+    probe = _load("cue_probe").probe_accuracy
+    g = torch.Generator().manual_seed(0)
+    n, k, f = 200, 4, 32
+    y = torch.arange(n) % k
+    noise = torch.randn(n, f, generator=g)
+    coded = noise + 5.0 * torch.nn.functional.one_hot(y, f).float()  # the cue in 4 of 32 dims, 5 sd apart
+    assert probe(coded, y, k) >= 0.95
+    assert probe(noise, y, k) <= 0.5  # chance is 0.25; 50 held-out samples
+
+
+@pytest.mark.sim
+def test_cue_frames_draw_one_row_per_cue(tmp_path, monkeypatch):
+    from PIL import Image
+
+    mod = _load("cue_frames")
+    out = tmp_path / "cue.png"
+    monkeypatch.setattr(sys, "argv", ["cue_frames.py", "--task", "press_button", "--size", "32", "--scale", "1",
+                                      "--out", str(out)])
+    mod.main()
+    img = np.asarray(Image.open(out))
+    assert img.shape == (4 * 32, 2 * 32, 3)  # 4 cues (1 to 4 dots) x front, wrist
+    rows = img.reshape(4, 32, 64, 3).astype(int)
+    for a in range(4):
+        for b in range(a + 1, 4):
+            assert np.abs(rows[a] - rows[b]).sum() > 0, (a, b)  # the same layout; only the dots differ
+    monkeypatch.setattr(sys, "argv", ["cue_frames.py", "--task", "nope", "--out", str(out)])
+    with pytest.raises(SystemExit, match="press_button"):
+        mod.main()
