@@ -64,10 +64,12 @@ def main() -> None:
     import torch
     from tqdm import tqdm
 
+    from himem.config import to_dict
     from himem.envs import make_env
     from himem.envs.experts import make_expert
     from himem.envs.memsuite.tasks import _TASKS
     from himem.policies.himem_policy import HiMemPolicy
+    from himem.train.seed import numerics_info
 
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
@@ -115,7 +117,8 @@ def main() -> None:
     y = torch.tensor(labels)
     result = {"policy": str(args.policy), "task": args.task, "event": args.event, "episodes": len(labels),
               "episodes_without_event": missing, "n_cues": n_cues, "chance": 1.0 / n_cues,
-              "accuracy": {k: probe_accuracy(torch.stack(v).float(), y, n_cues) for k, v in rows.items()}}
+              "accuracy": {k: probe_accuracy(torch.stack(v).float(), y, n_cues) for k, v in rows.items()},
+              "policy_config": to_dict(policy.cfg), "machine": numerics_info()}
     print(f"| what is probed ({len(labels)} episodes, held-out 25%) | cue accuracy |\n|---|---:|")
     for k, v in result["accuracy"].items():
         print(f"| {k} | {100 * v:.0f}% |")

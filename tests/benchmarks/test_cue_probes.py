@@ -49,3 +49,25 @@ def test_cue_frames_draw_one_row_per_cue(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["cue_frames.py", "--task", "nope", "--out", str(out)])
     with pytest.raises(SystemExit, match="press_button"):
         mod.main()
+
+
+def test_collect_evals_merges_eval_files_by_label_and_names_bad_input(tmp_path, capsys):
+    import json
+
+    mod = _load("collect_evals")
+    files = []
+    for label, task, rate in (("a", "press_button", 0.1), ("a", "pick_place", 0.9), ("b", "press_button", 0.3)):
+        p = tmp_path / f"{label}_{task}.json"
+        p.write_text(json.dumps({"task": task, "success_rate": rate, "ci95": [0.0, 1.0], "episodes": 10, "successes": int(10 * rate),
+                                 "failures": {"timed out": 1}, "policy_config": {"memory": {"null_slot": label == "b"}}}))
+        files.append(f"{label}={p}")
+    out = mod.main(["--out", str(tmp_path / "m.json"), *files])
+    assert json.loads((tmp_path / "m.json").read_text()) == out
+    assert out["results"]["a"]["tasks"]["pick_place"]["success_rate"] == 0.9
+    assert out["results"]["b"]["config"]["memory"]["null_slot"] is True and "cpu" in out["machine"]
+    assert "| b | 30% | - |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="LABEL=EVAL.json"):
+        mod.main(["--out", str(tmp_path / "x.json"), str(files[0]).split("=", 1)[1]])
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(SystemExit, match="himem eval --out"):
+        mod.main(["--out", str(tmp_path / "x.json"), f"c={tmp_path / 'bad.json'}"])
