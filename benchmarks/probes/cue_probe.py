@@ -65,6 +65,7 @@ def main() -> None:
     from tqdm import tqdm
 
     from himem.config import to_dict
+    from himem.data.store import atomic_write_text
     from himem.envs import make_env
     from himem.envs.experts import make_expert
     from himem.envs.memsuite.tasks import _TASKS
@@ -84,24 +85,24 @@ def main() -> None:
     labels, missing = [], 0
     for i in tqdm(range(args.episodes), desc=f"cue probe {args.task}", unit="ep"):
         seed, cue = args.seed_start + i, i % n_cues
-        obs, info = env.reset(seed=seed, options={"cue": cue})
+        obs, _ = env.reset(seed=seed, options={"cue": cue})
         expert = make_expert(env)
         expert.reset(seed)
         policy.reset(seed)
-        first, after = None, None
-        for t in range(env.unwrapped.max_steps if hasattr(env.unwrapped, "max_steps") else 400):
+        first, after, fired = None, None, False
+        for t in range(env.unwrapped.max_steps):
             with torch.no_grad():
                 out = policy.model.step(policy._obs_to_batch(obs), policy.state)
             if t == 0:
                 first = (out.x[0, 0].clone(), np.concatenate([np.asarray(obs["images"][k], np.float32).ravel()
                                                              for k in sorted(obs["images"])]))
-            if after is None and info.get("_fired"):
+            if fired:  # the first policy step after the event
                 st = policy.state  # the bank after that step (its own write included)
                 valid = st.valid_mask()[0]
                 bank = st.tokens[0][valid].mean(0) if bool(valid.any()) else torch.zeros(st.tokens.shape[-1])
                 after = (out.x_tilde[0, 0].clone(), out.c_m[0, 0].clone(), bank.clone())
             obs, _, term, trunc, info = env.step(expert.select_action(obs))
-            info["_fired"] = args.event in info.get("events", [])
+            fired = args.event in info.get("events", [])
             if after is not None or term or trunc:
                 break
         if after is None:
@@ -124,8 +125,7 @@ def main() -> None:
         print(f"| {k} | {100 * v:.0f}% |")
     print(f"| chance | {100 / n_cues:.0f}% |")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1))
+        atomic_write_text(args.json, json.dumps(result, indent=1))
         print(f"wrote {args.json}")
 
 

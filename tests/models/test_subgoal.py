@@ -53,6 +53,16 @@ def _batch(cfg, **kw):
     return b
 
 
+def _assert_head_loss_reaches_memory_and_encoder(m, b, head, key):
+    """The head's loss alone (targets ``key``) reaches the head, the read path, the written tokens and the encoder."""
+    out, tg, _ = m.run_parallel(b)
+    loss = ((getattr(m, head)(out.x_tilde) - tg[key]).pow(2).mean(-1) * tg[f"{key}_mask"]).sum()
+    loss.backward()
+    named = dict(m.named_parameters())
+    for name in (f"{head}.net.0.weight", "memory.w_m.weight", "memory.token_net.0.weight", "encoder.img.weight"):
+        assert named[name].grad is not None and named[name].grad.abs().sum() > 0, name
+
+
 def test_subgoal_loss_falls_and_reaches_the_memory_and_the_encoder():
     cfg = _cfg(teacher_warmup_steps=1000)
     m = make_model(cfg)
@@ -60,12 +70,7 @@ def test_subgoal_loss_falls_and_reaches_the_memory_and_the_encoder():
     b = _batch(cfg, B=2, L=24)
     _, metrics = m(b)
     assert "loss/subgoal" in metrics and metrics["loss/subgoal"] > 0
-    out, tg, _ = m.run_parallel(b)  # L_sub alone reaches the read path, the written tokens and the encoder
-    l_sub = ((m.subgoal(out.x_tilde) - tg["sub"]).pow(2).mean(-1) * tg["sub_mask"]).sum()
-    l_sub.backward()
-    named = dict(m.named_parameters())
-    for name in ("subgoal.net.0.weight", "memory.w_m.weight", "memory.token_net.0.weight", "encoder.img.weight"):
-        assert named[name].grad is not None and named[name].grad.abs().sum() > 0, name
+    _assert_head_loss_reaches_memory_and_encoder(m, b, "subgoal", "sub")
     losses = fit(m, b, 40, "loss/subgoal")
     assert losses[-1] < 0.5 * losses[0]
 
@@ -123,12 +128,7 @@ def test_horizon_loss_falls_and_reaches_the_memory_without_gripper_events():
     b = make_batch(cfg, B=2, L=24)
     _, metrics = m(b)
     assert metrics["loss/subgoal_horizon"] > 0 and "loss/subgoal" not in metrics
-    out, tg, _ = m.run_parallel(b)
-    l_h = ((m.subgoal_horizon(out.x_tilde) - tg["sub_h"]).pow(2).mean(-1) * tg["sub_h_mask"]).sum()
-    l_h.backward()
-    named = dict(m.named_parameters())
-    for name in ("subgoal_horizon.net.0.weight", "memory.w_m.weight", "memory.token_net.0.weight", "encoder.img.weight"):
-        assert named[name].grad is not None and named[name].grad.abs().sum() > 0, name
+    _assert_head_loss_reaches_memory_and_encoder(m, b, "subgoal_horizon", "sub_h")
     losses = fit(m, b, 80, "loss/subgoal_horizon")
     assert losses[-1] < 0.5 * losses[0]
     with pytest.raises(ConfigError, match="subgoal.horizons"):

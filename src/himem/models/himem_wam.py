@@ -140,16 +140,14 @@ class HiMemWAM(nn.Module):
             self.spatial_read = MemorySpatialRead(ch, d, cfg.memory.spatial_read, len(cfg.data.cameras),
                                                   pixels_of=cfg.data.image_size if pixels else 0)
         self.action_decoder = ActionDecoder(cfg.decoder, spec.latent_dim, d, spec.action_dim, cfg.data.chunk)
-        self.subgoal = None  # G(x~_t): positions at the next J gripper events (subgoal.events; models/subgoal.py)
-        if cfg.subgoal.events > 0:
-            sg = cfg.subgoal
+        sg = cfg.subgoal
+        if sg.events > 0 or sg.horizons:
             check_dims(sg, spec.action_dim, spec.proprio_dim)  # fail at build time, not at the first batch
-            self.subgoal = SubgoalHead(d, sg.events, len(sg.position_dims), cfg.memory.gate_hidden)
-        self.subgoal_horizon = None  # G_h(x~_t): positions h steps ahead (subgoal.horizons; Stage III only)
-        if cfg.subgoal.horizons:
-            sg = cfg.subgoal
-            check_dims(sg, spec.action_dim, spec.proprio_dim)
-            self.subgoal_horizon = SubgoalHead(d, len(sg.horizons), len(sg.position_dims), cfg.memory.gate_hidden)
+        # G(x~_t): positions at the next J gripper events (subgoal.events; models/subgoal.py)
+        self.subgoal = SubgoalHead(d, sg.events, len(sg.position_dims), cfg.memory.gate_hidden) if sg.events > 0 else None
+        # G_h(x~_t): positions h steps ahead (subgoal.horizons; Stage III only)
+        self.subgoal_horizon = (SubgoalHead(d, len(sg.horizons), len(sg.position_dims), cfg.memory.gate_hidden)
+                                if sg.horizons else None)
         self.register_buffer("model_spec", spec.as_tensor())  # persisted: rebuild without the store
         if cfg.finetune.freeze_encoder:
             self.encoder.requires_grad_(False)  # the Trainer optimizes only parameters that require grad
