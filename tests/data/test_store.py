@@ -143,10 +143,15 @@ def test_killed_append_is_never_visible(tmp_path):
     assert tmp_dirs(), "writer never started"
     os.kill(p.pid, signal.SIGKILL)
     p.join()
+    # the writer must have died by the kill, mid-write; a writer that ended by itself (an error in it, or a finished
+    # write) tests nothing here, and its exit code says which
+    assert p.exitcode == -signal.SIGKILL, f"writer ended by itself (exit code {p.exitcode}) before the kill"
+    left = sorted(q.name for q in (s.root / "episodes").iterdir())
     reader = EpisodeStore(s.root)
     assert reader.episode_indices() == [0]  # the partial episode is invisible
     assert reader.read_episode(0).length == 10
-    assert reader.clean_tmp() >= 1
+    assert reader.clean_tmp() >= 1, f"the killed writer's directory was kept; episodes/ held {left}"
+    assert not list((s.root / "episodes").glob(".tmp-*"))  # its directory and its owner file are gone
 
 
 def test_concurrent_writers_get_distinct_indices(tmp_path):
