@@ -213,3 +213,9 @@ def test_direct_chunk_reads_equal_zarrs_and_other_layouts_go_through_zarr(tmp_pa
     assert not isinstance(arr, S._ChunkFiles) and np.array_equal(arr[:], np.ones((37, 2), np.float32))
     with pytest.raises(KeyError):
         S._EpisodeGroup(s._path(i))["no_such_field"]
+    # an array's zarr.json is parsed once per group: a second lookup reads no file and returns the same reader
+    want = z["proprio"][0:37]
+    (s._path(i) / "proprio" / "zarr.json").rename(s._path(i) / "proprio" / "moved.json")
+    assert g["proprio"] is g["proprio"] and np.array_equal(g["proprio"][0:37], want)
+    with pytest.raises(KeyError):  # a new group parses it again, and finds it gone
+        S._EpisodeGroup(s._path(i))["proprio"]

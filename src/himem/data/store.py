@@ -306,8 +306,15 @@ class _EpisodeGroup:
         if not isinstance(meta, dict) or meta.get("zarr_format") != 3 or meta.get("node_type") != "group":
             raise ValueError("zarr.json is not a zarr v3 group")
         self.path, self.attrs, self._zarr = path, meta.get("attributes", {}), None
+        self._arrays: dict[str, Any] = {}  # key -> its reader, so an array's zarr.json is parsed once (episodes are immutable)
 
     def __getitem__(self, key: str):
+        arr = self._arrays.get(key)
+        if arr is None:
+            arr = self._arrays[key] = self._open(key)
+        return arr
+
+    def _open(self, key: str):
         p = self.path / key
         try:
             meta = json.loads((p / "zarr.json").read_text())
