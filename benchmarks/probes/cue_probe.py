@@ -8,7 +8,10 @@ are not executed), and fits linear probes for the cue value on what the policy h
 - ``c^m after event``: the retrieved memory context at that step;
 - ``bank after event``: the mean of the bank's tokens after that step (is the cue in what was written, whatever the read
   attends to?);
-- ``pixels at step 0``: the raw frames (is the cue in the pixels at this frame size?).
+- ``pixels at step 0``: the raw frames (is the cue in the pixels at this frame size?);
+- ``conv stage k at step 0`` (k = 1 .. the encoder's stages) and ``conv features at step 0`` (each view's ConvEncoder
+  output, before the fusion into x): where inside the encoder the cue is lost, between the pixels and x. The first
+  ``finetune.freeze_conv_stages`` stages are Stage II's, frozen in Stage III.
 
     python benchmarks/probes/cue_probe.py RUN/stage3 --task press_button --episodes 80 [--json OUT]
 
@@ -64,6 +67,7 @@ def main() -> None:
     import torch
     from tqdm import tqdm
 
+    from himem import constants as C
     from himem.config import to_dict
     from himem.data.store import atomic_write_text
     from himem.envs import make_env
@@ -81,7 +85,10 @@ def main() -> None:
     if policy.model.memory is None:
         raise SystemExit(f"{args.policy}: a policy without memory (memory.enabled=false) has no x~ or c^m to probe")
     env = make_env(args.task, image_size=policy.image_size)
-    rows = {"x at step 0": [], "pixels at step 0": [], "x~ after event": [], "c^m after event": [], "bank after event": []}
+    vision = policy.model.encoder.vision
+    stages = [f"conv stage {k} at step 0" for k in range(1, len(vision.stages) + 1)]
+    rows = {"pixels at step 0": [], **{k: [] for k in stages}, "conv features at step 0": [], "x at step 0": [],
+            "x~ after event": [], "c^m after event": [], "bank after event": []}
     labels, missing = [], 0
     for i in tqdm(range(args.episodes), desc=f"cue probe {args.task}", unit="ep"):
         seed, cue = args.seed_start + i, i % n_cues
@@ -91,11 +98,16 @@ def main() -> None:
         policy.reset(seed)
         first, after, fired = None, None, False
         for t in range(env.unwrapped.max_steps):
+            batch = policy._obs_to_batch(obs)
             with torch.no_grad():
-                out = policy.model.step(policy._obs_to_batch(obs), policy.state)
+                out = policy.model.step(batch, policy.state)
             if t == 0:
+                frames = batch[C.OBS_IMAGES].flatten(0, 2)  # (V, 3, S, S), as the encoder gets them
+                with torch.no_grad():
+                    inside = [vision.stem(frames, k).flatten() for k in range(1, len(vision.stages) + 1)]
+                    conv = vision(frames).flatten()  # (V * D) each view's features before the fusion
                 first = (out.x[0, 0].clone(), np.concatenate([np.asarray(obs["images"][k], np.float32).ravel()
-                                                             for k in sorted(obs["images"])]))
+                                                             for k in sorted(obs["images"])]), inside, conv)
             if fired:  # the first policy step after the event
                 st = policy.state  # the bank after that step (its own write included)
                 valid = st.valid_mask()[0]
@@ -110,6 +122,9 @@ def main() -> None:
             continue
         rows["x at step 0"].append(first[0])
         rows["pixels at step 0"].append(torch.as_tensor(first[1]))
+        for k, f in zip(stages, first[2]):
+            rows[k].append(f)
+        rows["conv features at step 0"].append(first[3])
         rows["x~ after event"].append(after[0])
         rows["c^m after event"].append(after[1])
         rows["bank after event"].append(after[2])

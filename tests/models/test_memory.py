@@ -210,3 +210,54 @@ def test_gate_loss_positive_weight():
     l1, _ = gate_loss(logit, torch.zeros(1, 4), b, m, m, 0.0, 0.0, pos_weight=1.0)
     l4, _ = gate_loss(logit, torch.zeros(1, 4), b, m, m, 0.0, 0.0, pos_weight=4.0)
     torch.testing.assert_close(l4, l1 * (4 + 3) / 4)  # every term is log 2; the positive one counts 4x
+
+
+def test_token_recon_loss_standardises_the_target_and_masks_padded_steps():
+    """memory.token_recon: L_rec is the masked mean squared error of a linear decoder against x standardised per dim;
+    padded steps count for nothing; a decoder that inverts the token exactly scores 0."""
+    torch.manual_seed(0)
+    cfg = MemoryConfig(token_dim=D, max_tokens=4, heads=2, attn_dim=8, gate_hidden=16, token_recon=1.0)
+    m = GatedMemory(cfg, D, DH, DL)
+    x = torch.randn(2, 7, D) * torch.linspace(0.01, 10.0, D) + 3.0  # dims of very different scales
+    mask = torch.ones(2, 7, dtype=torch.bool)
+    mask[1, 4:] = False
+    n = mask.sum()
+    xs = x[mask]
+    target = (x - xs.mean(0)) / xs.std(0, unbiased=False)
+    with torch.no_grad():
+        m.token_decoder.weight.copy_(torch.eye(D))
+        m.token_decoder.bias.zero_()
+    assert m.recon_loss(target, x, mask).item() == pytest.approx(0.0, abs=1e-8)  # gamma = the standardised x
+    gamma = torch.randn(2, 7, D)
+    want = ((gamma - target).pow(2).mean(-1) * mask).sum() / n
+    torch.testing.assert_close(m.recon_loss(gamma, x, mask), want)
+    garbage = gamma.clone()
+    garbage[1, 4:] = 1e6  # padded steps: anything there is ignored
+    torch.testing.assert_close(m.recon_loss(garbage, x, mask), want)
+    with pytest.raises(ConfigError, match="memory.token_recon"):
+        MemoryConfig(token_recon=-1.0)
+    with pytest.raises(ConfigError, match="memory.token_recon"):
+        make().recon_loss(gamma, x, mask)  # off: no decoder
+
+
+def test_token_recon_trains_the_tokens_to_keep_their_step_and_never_moves_the_target():
+    """In HiMemWAM's loss: off by default (no decoder, no term); on, the term is in the loss, falls on a fixed batch,
+    and its gradient reaches the decoder and the token network while the target x gets none through it."""
+    from himem.testing.standins import fit, make_batch, make_model, tiny_cfg
+
+    m0 = make_model(tiny_cfg())
+    assert m0.memory.token_decoder is None and "loss/token_recon" not in m0(make_batch(tiny_cfg()))[1]
+    cfg = tiny_cfg(token_recon=1.0, teacher_warmup_steps=1000)
+    m = make_model(cfg)
+    b = make_batch(cfg, B=2, L=24)
+    out, tg, _ = m.run_parallel(b)
+    x = out.x.detach().requires_grad_(True)  # the target alone: L_rec's gradient must not reach it
+    m.memory.recon_loss(out.gamma, x, tg["step"]).backward()
+    assert x.grad is None
+    named = dict(m.named_parameters())
+    for name in ("memory.token_decoder.weight", "memory.token_net.0.weight"):
+        assert named[name].grad is not None and named[name].grad.abs().sum() > 0, name
+    _, metrics = m(b)
+    assert metrics["loss/token_recon"] > 0
+    losses = fit(m, b, 60, "loss/token_recon")
+    assert losses[-1] < 0.5 * losses[0]

@@ -40,6 +40,10 @@ class MemoryConfig:
     #                          N + 1): the mass retrieval puts on matching tokens then grows with their number, so c^m
     #                          can count events (n presses). False = the paper's Attn(W_q x, W_k M, W_v M) over M alone,
     #                          a convex mix that is the same for one matching token as for four. c^m stays 0 on an empty bank
+    token_recon: float = 0.0  # weight of L_rec in Stage III's loss: a linear decoder maps each candidate token gamma_t
+    #                           back to the (stop-gradient, batch-standardised) encoder state x_t, so the tokens keep what
+    #                           the frame showed when they were written (a cue seen once) whether or not the action loss
+    #                           asks for it yet. 0 = off (the paper's tokens are shaped by the task loss alone)
 
     def __post_init__(self):
         check(self.token_dim >= 1, "memory.token_dim", f"expected >= 1, got {self.token_dim}")
@@ -54,6 +58,7 @@ class MemoryConfig:
         check(self.fixed_point_tol >= 0, "memory.fixed_point_tol", f"expected >= 0, got {self.fixed_point_tol}")
         check(self.grad_unroll >= 1, "memory.grad_unroll", f"expected >= 1, got {self.grad_unroll}")
         check(self.spatial_read >= 0, "memory.spatial_read", f"expected >= 0 (0 = off), got {self.spatial_read}")
+        check(self.token_recon >= 0, "memory.token_recon", f"expected a loss weight >= 0 (0 = off), got {self.token_recon}")
 
 
 PRESETS = {

@@ -373,6 +373,10 @@ class HiMemWAM(nn.Module):
             sm = tg["step"].float()
             metrics.update(gm)
             metrics["loss/gate"] = l_gate.detach()
+            if self.memory.token_decoder is not None:  # memory.token_recon: the tokens keep their step's x (L_rec)
+                l_rec = self.memory.recon_loss(out.gamma, out.x, tg["step"])
+                loss = loss + self.mcfg.token_recon * l_rec
+                metrics["loss/token_recon"] = l_rec.detach()
             metrics["mem/writes_per_step"] = ((out.written.float() * sm).sum() / sm.sum().clamp(min=1)).detach()
             metrics["mem/bank_size"] = ((out.bank_size.float() * sm).sum() / sm.sum().clamp(min=1)).detach()
             metrics["mem/alpha_r"] = ((out.alpha_r * sm).sum() / sm.sum().clamp(min=1)).detach()

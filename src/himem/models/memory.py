@@ -49,7 +49,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from himem.config.memory import MemoryConfig
-from himem.errors import DataError
+from himem.errors import ConfigError, DataError
 from himem.models.encoder import PixelQuery, SpatialQuery
 
 
@@ -167,6 +167,8 @@ class GatedMemory(nn.Module):
         self.w_m = nn.Linear(state_dim, state_dim, bias=False)  # W_m
         self.write_gate = _mlp(state_dim + skill_dim + 1, cfg.gate_hidden, 1)  # G_w(x~_t, z^h_t, b_t)
         self.token_net = _mlp(state_dim + skill_dim + latent_dim, cfg.gate_hidden, cfg.token_dim)  # Gamma_psi
+        # memory.token_recon: a linear map from a token back to the encoder state of its step (training only: L_rec)
+        self.token_decoder = nn.Linear(cfg.token_dim, state_dim) if cfg.token_recon > 0 else None
         # W_m starts at zero: at the start of Stage III x~ = x exactly, so the Stage-II planner/executor see the
         # inputs they were trained on; W_m still gets gradient (alpha^r c^m dL/dx~), the rest follows.
         nn.init.zeros_(self.w_m.weight)
@@ -195,6 +197,25 @@ class GatedMemory(nn.Module):
     def candidate(self, state: Tensor, z_h: Tensor, pooled_latent: Tensor) -> Tensor:
         """gamma = Gamma_psi(state, z^h, Pool(Z^l)): (..., D), (..., D_h), (..., D_l) -> (..., D_m)."""
         return self.token_net(torch.cat([state, z_h, pooled_latent], -1))
+
+    def recon_loss(self, gamma: Tensor, x: Tensor, mask: Tensor) -> Tensor:
+        """L_rec (memory.token_recon): how well a linear decoder recovers x_t from the candidate token gamma_t.
+
+        gamma (B, T, D_m), x (B, T, D), mask (B, T) bool (steps inside the episode) -> (). The target is x detached and
+        standardised per dim over the batch's masked steps, so every direction of x counts alike (a cue coded in a
+        low-variance direction as much as the arm's position). Gradient reaches the decoder and, through gamma, the
+        token network and what feeds it; never the target.
+        """
+        if self.token_decoder is None:
+            raise ConfigError("GatedMemory.recon_loss: memory.token_recon=0 builds no token decoder; set memory.token_recon > 0")
+        m = mask.to(x.dtype).unsqueeze(-1)  # (B, T, 1)
+        n = m.sum().clamp(min=1.0)
+        with torch.no_grad():
+            mu = (x * m).sum((0, 1)) / n  # (D,)
+            sd = (((x - mu) ** 2 * m).sum((0, 1)) / n).sqrt().clamp(min=1e-4)
+            target = (x - mu) / sd  # (B, T, D)
+        err = (self.token_decoder(gamma) - target).pow(2).mean(-1, keepdim=True)  # (B, T, 1)
+        return (err * m).sum() / n
 
     # ---- parallel (training) ---------------------------------------------------------------------------------------
     def bank_masks(self, written: Tensor, init: MemoryState | None = None) -> tuple[Tensor, Tensor, Tensor]:
