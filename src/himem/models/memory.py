@@ -14,6 +14,10 @@ softmax runs over. The paper's retrieval is a convex mix, so one copy of a token
 slot the weight on matching tokens is n e^s / (e^s0 + n e^s), which grows with their number n, so c^m can carry a
 count. c^m stays exactly 0 on an empty bank (all weight on the null slot).
 
+``memory.token_recon`` (our option; off in every preset) adds L_rec to Stage III's loss: a linear decoder recovers
+each candidate token's step state x_t (stop-gradient, standardised), so a token keeps what its step saw even where
+the action loss does not ask for it yet (``GatedMemory.recon_loss``).
+
 Two ways to run it, which agree (tested):
 
 * ``step()``-style (``read_step`` / ``write_step`` on a ``MemoryState``): one step at a time, for inference.
