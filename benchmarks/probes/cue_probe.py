@@ -8,6 +8,9 @@ are not executed), and fits linear probes for the cue value on what the policy h
 - ``c^m after event``: the retrieved memory context at that step;
 - ``bank after event``: the mean of the bank's tokens after that step (is the cue in what was written, whatever the read
   attends to?);
+- ``cue-time tokens after event``: the mean of the raw tokens in that bank that were written while the cue was in view
+  (the env's observation phase, its first ``obs_steps`` steps), zeros in an episode that has none; the JSON counts
+  those episodes;
 - ``pixels at step 0``: the raw frames (is the cue in the pixels at this frame size?);
 - ``conv stage k at step 0`` (k = 1 .. the encoder's stages) and ``conv features at step 0`` (each view's ConvEncoder
   output, before the fusion into x): where inside the encoder the cue is lost, between the pixels and x. The first
@@ -88,7 +91,11 @@ def main() -> None:
     vision = policy.model.encoder.vision
     stages = [f"conv stage {k} at step 0" for k in range(1, len(vision.stages) + 1)]
     rows = {"pixels at step 0": [], **{k: [] for k in stages}, "conv features at step 0": [], "x at step 0": [],
-            "x~ after event": [], "c^m after event": [], "bank after event": []}
+            "x~ after event": [], "c^m after event": [], "bank after event": [], "cue-time tokens after event": []}
+    cue_steps = int(env.unwrapped.obs_steps) if _TASKS[args.task].cue_at_start else None
+    if cue_steps is None:
+        raise SystemExit(f"--task {args.task!r}: its cue is not shown from the start; this probe reads the first steps")
+    no_cue_token = 0
     labels, missing = [], 0
     for i in tqdm(range(args.episodes), desc=f"cue probe {args.task}", unit="ep"):
         seed, cue = args.seed_start + i, i % n_cues
@@ -112,7 +119,9 @@ def main() -> None:
                 st = policy.state  # the bank after that step (its own write included)
                 valid = st.valid_mask()[0]
                 bank = st.tokens[0][valid].mean(0) if bool(valid.any()) else torch.zeros(st.tokens.shape[-1])
-                after = (out.x_tilde[0, 0].clone(), out.c_m[0, 0].clone(), bank.clone())
+                at_cue = st.raw_mask()[0] & (st.slot_steps[0] >= 0) & (st.slot_steps[0] < cue_steps)  # (N,)
+                cue_tok = st.tokens[0][at_cue].mean(0) if bool(at_cue.any()) else torch.zeros(st.tokens.shape[-1])
+                after = (out.x_tilde[0, 0].clone(), out.c_m[0, 0].clone(), bank.clone(), cue_tok.clone(), bool(at_cue.any()))
             obs, _, term, trunc, info = env.step(expert.select_action(obs))
             fired = args.event in info.get("events", [])
             if after is not None or term or trunc:
@@ -128,17 +137,21 @@ def main() -> None:
         rows["x~ after event"].append(after[0])
         rows["c^m after event"].append(after[1])
         rows["bank after event"].append(after[2])
+        rows["cue-time tokens after event"].append(after[3])
+        no_cue_token += not after[4]
         labels.append(cue)
     env.close()
     y = torch.tensor(labels)
     result = {"policy": str(args.policy), "task": args.task, "event": args.event, "episodes": len(labels),
-              "episodes_without_event": missing, "n_cues": n_cues, "chance": 1.0 / n_cues,
+              "episodes_without_event": missing, "cue_steps": cue_steps, "episodes_without_cue_time_token": no_cue_token,
+              "n_cues": n_cues, "chance": 1.0 / n_cues,
               "accuracy": {k: probe_accuracy(torch.stack(v).float(), y, n_cues) for k, v in rows.items()},
               "policy_config": to_dict(policy.cfg), "machine": numerics_info()}
     print(f"| what is probed ({len(labels)} episodes, held-out 25%) | cue accuracy |\n|---|---:|")
     for k, v in result["accuracy"].items():
         print(f"| {k} | {100 * v:.0f}% |")
     print(f"| chance | {100 / n_cues:.0f}% |")
+    print(f"{no_cue_token} of {len(labels)} episodes hold no raw token written in the first {cue_steps} steps after the event")
     if args.json:
         atomic_write_text(args.json, json.dumps(result, indent=1))
         print(f"wrote {args.json}")
