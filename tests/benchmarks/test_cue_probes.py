@@ -71,3 +71,32 @@ def test_collect_evals_merges_eval_files_by_label_and_names_bad_input(tmp_path, 
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(SystemExit, match="himem eval --out"):
         mod.main(["--out", str(tmp_path / "x.json"), f"c={tmp_path / 'bad.json'}"])
+
+
+@pytest.mark.sim
+def test_cue_probe_runs_end_to_end_and_writes_every_row(tmp_path, monkeypatch, capsys):
+    """cue_probe.py on a tiny untrained policy with press_button's dims: one row per conv stage, the cue-time tokens,
+    and the counts in the JSON (the accuracies of an untrained policy on 8 episodes mean nothing; the rows must exist)."""
+    import json
+
+    from himem.config import get_preset
+    from himem.models.himem_wam import HiMemWAM, ModelSpec
+    from himem.policies.himem_policy import HiMemPolicy
+
+    cfg = get_preset("tiny")
+    torch.manual_seed(0)
+    spec = ModelSpec(proprio_dim=5, action_dim=4, latent_dim=cfg.tokenizer.latent_dim, skill_dim=cfg.skills.skill_dim)
+    stats = {"proprio": {"mean": [0.0] * 5, "std": [1.0] * 5}, "action": {"mean": [0.0] * 4, "std": [1.0] * 4}}
+    ck = HiMemPolicy(HiMemWAM(cfg, spec), cfg, stats).save_pretrained(tmp_path / "ck")
+    out = tmp_path / "probe.json"
+    monkeypatch.setattr(sys, "argv", ["cue_probe.py", str(ck), "--episodes", "8", "--json", str(out)])
+    _load("cue_probe").main()
+    res = json.loads(out.read_text())
+    stages = len(cfg.policy.image_widths)
+    assert list(res["accuracy"]) == ["pixels at step 0", *[f"conv stage {k} at step 0" for k in range(1, stages + 1)],
+                                     "conv features at step 0", "x at step 0", "x~ after event", "c^m after event",
+                                     "bank after event", "cue-time tokens after event"]
+    assert res["episodes"] + res["episodes_without_event"] == 8 and res["episodes"] >= 4  # the expert presses
+    assert res["cue_steps"] == 5 and 0 <= res["episodes_without_cue_time_token"] <= res["episodes"]
+    assert all(0.0 <= v <= 1.0 for v in res["accuracy"].values())
+    assert "| cue-time tokens after event |" in capsys.readouterr().out
