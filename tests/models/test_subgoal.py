@@ -133,3 +133,31 @@ def test_horizon_loss_falls_and_reaches_the_memory_without_gripper_events():
     assert losses[-1] < 0.5 * losses[0]
     with pytest.raises(ConfigError, match="subgoal.horizons"):
         tiny_cfg(subgoal={"horizons": [0, 4]})
+
+
+def test_time_to_go_targets_count_the_steps_left():
+    from himem.models.subgoal import time_to_go_targets
+
+    L, W = 10, 8
+    timestep = torch.arange(L).repeat(2, 1) + torch.tensor([[0], [30]])  # row 1: a window from step 30 of its episode
+    length = torch.tensor([6, 40])
+    valid = torch.arange(L)[None] < torch.tensor([[6], [10]])
+    tgt, mask = time_to_go_targets(timestep, length, valid, W)
+    assert tgt.shape == mask.shape == (2, W)
+    torch.testing.assert_close(tgt[0, :6], torch.log1p(torch.tensor([5.0, 4, 3, 2, 1, 0])))
+    torch.testing.assert_close(tgt[1], torch.log1p(torch.arange(9.0, 1.0, -1)))
+    assert mask[0].tolist() == [True] * 6 + [False] * 2 and bool(mask[1].all())
+
+
+def test_time_to_go_loss_falls_and_reaches_the_memory_and_the_encoder():
+    cfg = tiny_cfg(teacher_warmup_steps=1000, subgoal={"events": 0, "time_to_go": True})
+    m = make_model(cfg)
+    torch.nn.init.normal_(m.memory.w_m.weight, std=0.5)
+    assert m.subgoal is None and m.subgoal_horizon is None and m.subgoal_ttg is not None
+    b = make_batch(cfg, B=2, L=24, valid=[24, 15])
+    _, metrics = m(b)
+    assert metrics["loss/time_to_go"] > 0 and "loss/subgoal" not in metrics
+    _assert_head_loss_reaches_memory_and_encoder(m, b, "subgoal_ttg", "ttg")
+    losses = fit(m, b, 80, "loss/time_to_go")
+    assert losses[-1] < 0.5 * losses[0]
+    assert make_model(tiny_cfg()).subgoal_ttg is None  # off by default

@@ -6,7 +6,8 @@ Stage III weighs that loss with ``finetune.subgoal_weight``, Stage II with ``pol
 (``policy.ground_steps``) finds the first grasp through the same gripper and position dims.
 
 ``horizons`` (Stage III only) adds targets that need no gripper: the end-effector position h steps after t, for a task
-whose choices are not grasps (press_button: press again, or go to the white button).
+whose choices are not grasps (press_button: press again, or go to the white button). ``time_to_go`` (Stage III only)
+adds the steps left in the episode, which a count-type cue decides long before the choice is made.
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ class SubgoalConfig:
     horizons: list[int] = field(default_factory=list)  # Stage III: a second head on x~_t predicts the end-effector
     #                                                    position h steps after t for each h (the episode's last step
     #                                                    where it ends sooner), weighed in L_sub too; [] = off
+    time_to_go: bool = False  # Stage III: a head on x~_t predicts log(1 + the steps left in the episode), weighed in
+    #                           L_sub too. Dense at every step and needs no gripper: where the cue sets how long the
+    #                           rest takes (press_button's n presses), x~ must carry it after the cue is hidden
 
     def __post_init__(self):
         check(self.events >= 0, "subgoal.events", f"expected >= 0 (0 = off), got {self.events}")

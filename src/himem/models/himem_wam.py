@@ -60,7 +60,7 @@ from himem.models.executor import Executor
 from himem.models.latent_loss import LatentTargets, latent_losses, latent_targets
 from himem.models.memory import GatedMemory, MemorySpatialRead, MemoryState, gate_loss, masked_mean_pool
 from himem.models.planner import build_planner
-from himem.models.subgoal import SubgoalHead, batch_targets, check_dims, horizon_targets
+from himem.models.subgoal import SubgoalHead, batch_targets, check_dims, horizon_targets, time_to_go_targets
 
 
 @dataclass
@@ -148,6 +148,8 @@ class HiMemWAM(nn.Module):
         # G_h(x~_t): positions h steps ahead (subgoal.horizons; Stage III only)
         self.subgoal_horizon = (SubgoalHead(d, len(sg.horizons), len(sg.position_dims), cfg.memory.gate_hidden)
                                 if sg.horizons else None)
+        # G_T(x~_t): log(1 + steps left in the episode) (subgoal.time_to_go; Stage III only)
+        self.subgoal_ttg = SubgoalHead(d, 1, 1, cfg.memory.gate_hidden) if sg.time_to_go else None
         self.register_buffer("model_spec", spec.as_tensor())  # persisted: rebuild without the store
         if cfg.finetune.freeze_encoder:
             self.encoder.requires_grad_(False)  # the Trainer optimizes only parameters that require grad
@@ -251,6 +253,11 @@ class HiMemWAM(nn.Module):
             pos = batch[C.OBS_PROPRIO][..., self.cfg.subgoal.position_dims].float()
             hor_t, hor_m = horizon_targets(pos, inside, W, self.cfg.subgoal.horizons)  # (B, W, H, P), (B, W, H)
             sub |= {"sub_h": hor_t, "sub_h_mask": hor_m}
+        if self.subgoal_ttg is not None:  # steps left in the episode (models/subgoal.py)
+            ttg_t, ttg_m = time_to_go_targets(_require(batch, C.TIMESTEP, "step indices (the time-to-go targets)"),
+                                              _require(batch, C.EPISODE_LENGTH, "episode lengths (the time-to-go targets)"),
+                                              inside, W)  # (B, W), (B, W)
+            sub |= {"ttg": ttg_t[..., None, None], "ttg_mask": ttg_m[..., None]}  # (B, W, 1, 1), (B, W, 1): a head's shapes
         return sub | vars(lat) | {
             "W": W,
             "obs": {k: batch[k][:, :W] for k in (C.OBS_IMAGES, C.OBS_PROPRIO, C.OBS_FEATURES, C.OBS_FEATURE_TOKENS, C.OBS_CONV_STEM)
@@ -366,6 +373,10 @@ class HiMemWAM(nn.Module):
             l_hor = masked_mean((self.subgoal_horizon(out.x_tilde) - tg["sub_h"]).pow(2).mean(-1), tg["sub_h_mask"])
             loss = loss + m.subgoal_weight * l_hor
             metrics["loss/subgoal_horizon"] = l_hor.detach()
+        if self.subgoal_ttg is not None:
+            l_ttg = masked_mean((self.subgoal_ttg(out.x_tilde) - tg["ttg"]).pow(2).mean(-1), tg["ttg_mask"])  # (B,W,1) -> ()
+            loss = loss + m.subgoal_weight * l_ttg
+            metrics["loss/time_to_go"] = l_ttg.detach()
         if self.memory is not None:
             l_gate, gm = gate_loss(out.write_logit, out.alpha_r, tg["b"], tg["b_mask"], tg["step"], m.lambda_r, m.lambda_w,
                                    pos_weight=m.gate_pos_weight)

@@ -85,6 +85,16 @@ def horizon_targets(position: Tensor, valid: Tensor, W: int, horizons: list[int]
     return tgt, mask
 
 
+def time_to_go_targets(timestep: Tensor, length: Tensor, valid: Tensor, W: int) -> tuple[Tensor, Tensor]:
+    """log(1 + steps left in the episode) at each decision step (``subgoal.time_to_go``).
+
+    timestep (B, L) long (the step's index in its episode), length (B,) (the episode's length), valid (B, L) -> targets
+    (B, W), mask (B, W): the steps inside the episode. The last step has 0 steps left.
+    """
+    left = (length[:, None].to(timestep.dtype) - 1 - timestep[:, :W]).clamp(min=0)  # (B, W)
+    return torch.log1p(left.float()), valid[:, :W]
+
+
 def check_dims(scfg: SubgoalConfig, action_dim: int, proprio_dim: int) -> None:
     """subgoal.gripper_dims (with events) / position_dims must index the store's action / proprio vectors (a one-line
     ConfigError)."""
