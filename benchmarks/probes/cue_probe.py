@@ -92,9 +92,9 @@ def main() -> None:
     stages = [f"conv stage {k} at step 0" for k in range(1, len(vision.stages) + 1)]
     rows = {"pixels at step 0": [], **{k: [] for k in stages}, "conv features at step 0": [], "x at step 0": [],
             "x~ after event": [], "c^m after event": [], "bank after event": [], "cue-time tokens after event": []}
-    cue_steps = int(env.unwrapped.obs_steps) if _TASKS[args.task].cue_at_start else None
-    if cue_steps is None:
+    if not _TASKS[args.task].cue_at_start:
         raise SystemExit(f"--task {args.task!r}: its cue is not shown from the start; this probe reads the first steps")
+    cue_steps = int(env.unwrapped.obs_steps)  # the cue is in view for the observation phase
     no_cue_token = 0
     labels, missing = [], 0
     for i in tqdm(range(args.episodes), desc=f"cue probe {args.task}", unit="ep"):

@@ -54,6 +54,7 @@ from torch import Tensor, nn
 
 from himem.config.memory import MemoryConfig
 from himem.errors import ConfigError, DataError
+from himem.models.action_decoder import masked_mean
 from himem.models.encoder import PixelQuery, SpatialQuery
 
 
@@ -218,8 +219,7 @@ class GatedMemory(nn.Module):
             mu = (x * m).sum((0, 1)) / n  # (D,)
             sd = (((x - mu) ** 2 * m).sum((0, 1)) / n).sqrt().clamp(min=1e-4)
             target = (x - mu) / sd  # (B, T, D)
-        err = (self.token_decoder(gamma) - target).pow(2).mean(-1, keepdim=True)  # (B, T, 1)
-        return (err * m).sum() / n
+        return masked_mean((self.token_decoder(gamma) - target).pow(2).mean(-1), mask)  # (B, T) -> ()
 
     # ---- parallel (training) ---------------------------------------------------------------------------------------
     def bank_masks(self, written: Tensor, init: MemoryState | None = None) -> tuple[Tensor, Tensor, Tensor]:
