@@ -42,9 +42,12 @@ def test_teacher_forced_parallel_equals_sequential(n_max):
     torch.testing.assert_close(lp, ls, atol=1e-5, rtol=1e-5)
 
 
-def test_after_warmup_fixed_point_equals_sequential():
-    cfg = tiny_cfg(max_tokens=3, fixed_point_iters=40)
+@pytest.mark.parametrize("time_tag", [False, True])
+def test_after_warmup_fixed_point_equals_sequential(time_tag):
+    cfg = tiny_cfg(max_tokens=3, fixed_point_iters=40, time_tag=time_tag)
     m = visible_memory(make_model(cfg, seed=1))
+    if time_tag:  # W_tau starts at zero; keys of their own make the write steps matter (the batch's timestep is used)
+        torch.nn.init.normal_(m.memory.time_key.weight, std=1.0)
     m.memory.write_gate[-1].bias.data.fill_(0.3)  # about half the steps write
     m.eval()
     b = make_batch(cfg, B=2, L=24, valid=[24, 15])

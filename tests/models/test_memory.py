@@ -6,20 +6,27 @@ import torch.nn.functional as F
 
 from himem.config.decoder import DecoderConfig
 from himem.config.memory import MemoryConfig
-from himem.errors import ConfigError
+from himem.errors import ConfigError, DataError
 from himem.models.memory import GatedMemory, gate_loss, masked_mean_pool
 
 D, DH, DL, DM = 16, 4, 6, 8
 
 
-def make(n_max=4, seed=0, null_slot=False):
+def make(n_max=4, seed=0, null_slot=False, time_tag=False):
     torch.manual_seed(seed)
-    cfg = MemoryConfig(token_dim=DM, max_tokens=n_max, heads=2, attn_dim=8, gate_hidden=16, null_slot=null_slot)
+    cfg = MemoryConfig(token_dim=DM, max_tokens=n_max, heads=2, attn_dim=8, gate_hidden=16, null_slot=null_slot,
+                       time_tag=time_tag)
     m = GatedMemory(cfg, D, DH, DL)
     torch.nn.init.normal_(m.w_m.weight, std=0.3)  # W_m starts at 0; make the read visible in x~
     if null_slot:
         torch.nn.init.normal_(m.null_key, std=1.0)  # starts at 0; a key of its own makes the test see it
+    if time_tag:
+        torch.nn.init.normal_(m.time_key.weight, std=1.0)  # starts at 0; tags of their own make the test see them
     return m
+
+
+def steps_of(x):
+    return torch.arange(x.shape[1]).expand(x.shape[:2])
 
 
 def run_sequential(m, x, g, w):
@@ -50,15 +57,15 @@ def test_empty_bank_reads_zero(null_slot):
     assert torch.equal(r.c_m[:, 0], torch.zeros(3, D)) and r.c_m[:, 1].abs().sum() > 0
 
 
-@pytest.mark.parametrize("null_slot", [False, True])
+@pytest.mark.parametrize("null_slot,time_tag", [(False, False), (True, False), (False, True)])
 @pytest.mark.parametrize("n_max", [1, 2, 4, 64])
-def test_parallel_equals_sequential_with_compression(n_max, null_slot):
-    m = make(n_max, seed=n_max, null_slot=null_slot)
+def test_parallel_equals_sequential_with_compression(n_max, null_slot, time_tag):
+    m = make(n_max, seed=n_max, null_slot=null_slot, time_tag=time_tag)
     B, T = 3, 40
     x, g = torch.randn(B, T, D), torch.randn(B, T, DM)
     w = torch.rand(B, T, generator=torch.Generator().manual_seed(1)) < 0.5
     w[2] = False  # one episode never writes
-    par = m.read_parallel(x, g, w)
+    par = m.read_parallel(x, g, w, steps=steps_of(x))
     seq, _, sizes = run_sequential(m, x, g, w)
     for k in ("c_m", "alpha_r", "x_tilde"):
         torch.testing.assert_close(par.__dict__[k], seq[k], atol=1e-5, rtol=1e-5)
@@ -68,22 +75,22 @@ def test_parallel_equals_sequential_with_compression(n_max, null_slot):
     assert int(sizes.max()) <= n_max
 
 
-@pytest.mark.parametrize("null_slot", [False, True])
+@pytest.mark.parametrize("null_slot,time_tag", [(False, False), (True, False), (False, True)])
 @pytest.mark.parametrize("n_max", [1, 3, 64])
-def test_windows_read_from_the_carried_bank_as_the_whole_sequence_does(n_max, null_slot):
+def test_windows_read_from_the_carried_bank_as_the_whole_sequence_does(n_max, null_slot, time_tag):
     """memory.carry_across_windows: three windows, each starting from the bank the previous one ended with (state_after),
     read what one pass over the whole sequence reads, and end with the bank the step-by-step writes leave."""
-    m = make(n_max, seed=n_max, null_slot=null_slot)
+    m = make(n_max, seed=n_max, null_slot=null_slot, time_tag=time_tag)
     B, T, W = 3, 30, 10
     x, g = torch.randn(B, T, D), torch.randn(B, T, DM)
     w = torch.rand(B, T, generator=torch.Generator().manual_seed(2)) < 0.5
     w[2, :W] = False  # one row writes nothing in its first window
     steps = torch.arange(T).expand(B, T)
-    whole = m.read_parallel(x, g, w)
+    whole = m.read_parallel(x, g, w, steps=steps)
     _, seq_state, _ = run_sequential(m, x, g, w)
     state, reads = m.init_state(B), []
     for a in range(0, T, W):
-        reads.append(m.read_parallel(x[:, a : a + W], g[:, a : a + W], w[:, a : a + W], init=state))
+        reads.append(m.read_parallel(x[:, a : a + W], g[:, a : a + W], w[:, a : a + W], init=state, steps=steps[:, a : a + W]))
         state = m.state_after(g[:, a : a + W], w[:, a : a + W], steps[:, a : a + W], init=state)
     for k in ("c_m", "alpha_r", "x_tilde"):
         torch.testing.assert_close(torch.cat([r.__dict__[k] for r in reads], 1), whole.__dict__[k], atol=1e-5, rtol=1e-5)
@@ -116,6 +123,48 @@ def test_null_slot_lets_the_read_count_identical_tokens():
             assert bool((norms[1:] > norms[:-1] + 1e-4).all()), norms  # strictly more retrieved with every copy
         else:
             torch.testing.assert_close(c, c[:1].expand_as(c))  # one copy reads as much as five
+
+
+def test_time_tag_starts_as_the_paper_read_and_needs_the_steps():
+    """memory.time_tag: W_tau starts at zero, so the first read is the untagged one; without steps it is a named error."""
+    plain, tagged = make(n_max=8, seed=3), make(n_max=8, seed=3, time_tag=False)
+    tagged = GatedMemory(MemoryConfig(token_dim=DM, max_tokens=8, heads=2, attn_dim=8, gate_hidden=16, time_tag=True), D, DH, DL)
+    tagged.load_state_dict(plain.state_dict(), strict=False)
+    x, g, w = torch.randn(2, 9, D), torch.randn(2, 9, DM), torch.ones(2, 9, dtype=torch.bool)
+    torch.testing.assert_close(tagged.read_parallel(x, g, w, steps=steps_of(x)).c_m, plain.read_parallel(x, g, w).c_m)
+    with pytest.raises(DataError, match="steps="):
+        tagged.read_parallel(x, g, w)
+
+
+def test_time_tag_lets_the_read_find_the_first_token_among_alike_ones():
+    """A cue token written at step 0 among later tokens drawn from the same distribution: the read is trained to return
+    the cue's value at the last step. Keys from the token alone cannot tell the cue from the others (the loss stays near
+    the variance of a mix); with the write step in the key the read singles it out."""
+    B, T = 32, 8
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 1, D, generator=gen).expand(B, T, D).contiguous()  # the same query everywhere
+    w = torch.ones(B, T, dtype=torch.bool)
+    proj = torch.randn(DM, D, generator=gen)  # the cue's value, as the read must return it
+    final = {}
+    for time_tag in (False, True):
+        m = make(n_max=16, seed=1, time_tag=time_tag)
+        if time_tag:
+            torch.nn.init.zeros_(m.time_key.weight)  # as built: the read starts as the paper's
+        opt = torch.optim.Adam(m.parameters(), lr=3e-2)
+        for _ in range(120):
+            g = torch.randn(B, T, DM, generator=gen)
+            c = m.read_parallel(x, g, w, steps=steps_of(x)).c_m[:, -1]  # (B, D): the bank holds steps 0..T-2
+            loss = (c - g[:, 0] @ proj).pow(2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        g = torch.randn(B, T, DM, generator=gen)  # held-out episodes
+        with torch.no_grad():
+            c = m.read_parallel(x, g, w, steps=steps_of(x)).c_m[:, -1]
+        target = g[:, 0] @ proj
+        final[time_tag] = float((c - target).pow(2).mean() / target.pow(2).mean())  # 1 = returns nothing of the cue
+    assert final[True] < 0.1, final  # the tagged read returns the cue token
+    assert final[False] > 0.5, final  # the untagged read cannot single it out
 
 
 def test_bank_grows_only_on_writes_and_compresses_to_summary():

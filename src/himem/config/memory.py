@@ -44,6 +44,10 @@ class MemoryConfig:
     #                           back to the (stop-gradient, batch-standardised) encoder state x_t, so the tokens keep what
     #                           the frame showed when they were written (a cue seen once) whether or not the action loss
     #                           asks for it yet. 0 = off (the paper's tokens are shaped by the task loss alone)
+    time_tag: bool = False  # each raw token's retrieval key adds a learned linear map (zero at init) of sinusoidal
+    #                         features of the episode step it was written at, so a query can ask for the tokens of an
+    #                         episode phase (a cue shown only at the start) whatever they hold. The values are untagged,
+    #                         and so is the summary slot. False = the paper's keys W_k M, from the token alone
 
     def __post_init__(self):
         check(self.token_dim >= 1, "memory.token_dim", f"expected >= 1, got {self.token_dim}")

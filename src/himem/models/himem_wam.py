@@ -210,10 +210,10 @@ class HiMemWAM(nn.Module):
                           write_logit=write_logit, gamma=gamma, written=written, bank_size=bank_size)
 
     def _pass(self, x: Tensor, obs: dict | None, bank_gamma: Tensor, bank_written: Tensor, actions: bool = True,
-              init: MemoryState | None = None) -> PassOutput:
+              init: MemoryState | None = None, steps: Tensor | None = None) -> PassOutput:
         """Parallel pass: the bank at t = ``init`` (None: empty) plus bank_gamma at the steps tau < t with bank_written
-        (compressed past N_max)."""
-        r = self.memory.read_parallel(x, bank_gamma, bank_written, init)
+        (compressed past N_max). ``steps`` (B, T): episode step indices (the write steps memory.time_tag keys)."""
+        r = self.memory.read_parallel(x, bank_gamma, bank_written, init, steps=steps)
         out = self._heads(x, r.x_tilde, r.c_m, r.alpha_r, obs, r.bank_size, actions=actions)
         return out
 
@@ -325,7 +325,7 @@ class HiMemWAM(nn.Module):
         t_written = (tg["b"] > 0.5) & tg["b_mask"]  # (B, W) writes at b_bar_t = 1 (Eq. app_teacher_memory)
         t_gamma = self.teacher_tokens(x, tg["zh"], tg["zl"], tg["zl_mask"])  # (B, W, D_m)
         if teacher:
-            out = self._pass(x, tg["obs"], t_gamma, t_written, init=init)
+            out = self._pass(x, tg["obs"], t_gamma, t_written, init=init, steps=tg["timestep"])
             out.written = t_written
             if init is not None:
                 out.bank = self.memory.state_after(t_gamma, t_written, tg["timestep"], init)
@@ -336,7 +336,7 @@ class HiMemWAM(nn.Module):
         with torch.no_grad():
             xd = x.detach()
             for iters in range(1, self.mcfg.fixed_point_iters + 1):
-                o = self._pass(xd, tg["obs"], gamma, written, actions=False, init=init)  # flags and tokens only
+                o = self._pass(xd, tg["obs"], gamma, written, actions=False, init=init, steps=tg["timestep"])  # flags and tokens only
                 new_written = o.written & tg["step"]
                 flips = int((new_written != written).sum())
                 residual = float((o.gamma - gamma).abs().max()) if gamma.numel() else 0.0
@@ -346,7 +346,7 @@ class HiMemWAM(nn.Module):
                     break
         out = None
         for _ in range(self.mcfg.grad_unroll):
-            out = self._pass(x, tg["obs"], gamma, written, init=init)
+            out = self._pass(x, tg["obs"], gamma, written, init=init, steps=tg["timestep"])
             out.written = out.written & tg["step"]
             gamma, written = out.gamma, out.written
         if init is not None:  # the flags and tokens of the last pass build the bank the next window starts from

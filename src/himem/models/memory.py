@@ -18,6 +18,11 @@ count. c^m stays exactly 0 on an empty bank (all weight on the null slot).
 each candidate token's step state x_t (stop-gradient, standardised), so a token keeps what its step saw even where
 the action loss does not ask for it yet (``GatedMemory.recon_loss``).
 
+``memory.time_tag`` (our option; off in every preset) adds to each raw token's key a learned map of when it was
+written: k_c = W_k gamma_c + W_tau phi(tau_c), phi = sinusoidal features of the episode step tau_c (``time_features``).
+W_tau starts at zero, so the read starts as the paper's. A query can then single out the tokens of one episode
+phase, such as a cue shown only in the first steps, among later tokens whose content looks alike.
+
 Two ways to run it, which agree (tested):
 
 * ``step()``-style (``read_step`` / ``write_step`` on a ``MemoryState``): one step at a time, for inference.
@@ -56,6 +61,15 @@ from himem.config.memory import MemoryConfig
 from himem.errors import ConfigError, DataError
 from himem.models.action_decoder import masked_mean
 from himem.models.encoder import PixelQuery, SpatialQuery
+
+TIME_FREQS = 8  # memory.time_tag: sinusoids of periods 2 pi 2^i steps, i < 8 (episodes of a few hundred steps)
+
+
+def time_features(steps: Tensor) -> Tensor:
+    """phi(tau): steps (...) long -> (..., 2 * TIME_FREQS) float, [sin(tau / 2^i), cos(tau / 2^i)] for i < TIME_FREQS."""
+    freqs = torch.pow(2.0, -torch.arange(TIME_FREQS, device=steps.device, dtype=torch.float32))  # (F,)
+    ang = steps.float().unsqueeze(-1) * freqs  # (..., F)
+    return torch.cat([torch.sin(ang), torch.cos(ang)], -1)
 
 
 def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
@@ -168,6 +182,10 @@ class GatedMemory(nn.Module):
         self.summary_embed = nn.Parameter(torch.zeros(cfg.token_dim))  # tags the summary slot
         # memory.null_slot: a key per head whose value is 0; retrieval's softmax counts it beside the bank's slots
         self.null_key = nn.Parameter(torch.zeros(cfg.heads, self.dh)) if cfg.null_slot else None
+        # memory.time_tag: W_tau, the key of a raw token's write step (zero at init: the paper's read at the start)
+        self.time_key = nn.Linear(2 * TIME_FREQS, cfg.attn_dim, bias=False) if cfg.time_tag else None
+        if self.time_key is not None:
+            nn.init.zeros_(self.time_key.weight)
         self.read_gate = _mlp(2 * state_dim, cfg.gate_hidden, 1)  # G_r(x_t, c^m_t)
         self.w_m = nn.Linear(state_dim, state_dim, bias=False)  # W_m
         self.write_gate = _mlp(state_dim + skill_dim + 1, cfg.gate_hidden, 1)  # G_w(x~_t, z^h_t, b_t)
@@ -253,12 +271,18 @@ class GatedMemory(nn.Module):
         evict = prior_w & (rank < n_evicted[:, :, None])
         return raw, evict, n_evicted
 
-    def read_parallel(self, x: Tensor, gamma: Tensor, written: Tensor, init: MemoryState | None = None) -> MemoryRead:
+    def read_parallel(self, x: Tensor, gamma: Tensor, written: Tensor, init: MemoryState | None = None,
+                      steps: Tensor | None = None) -> MemoryRead:
         """x (B, T, D) states, gamma (B, T, D_m) candidate tokens, written (B, T) bool -> MemoryRead over all t.
 
         ``init``: the bank at the window start (carried from the episode's previous window); None = empty.
+        ``steps`` (B, T) long: each step's index in its episode, the write step a token's key is tagged with
+        (needed with memory.time_tag; the init's tokens carry theirs in ``slot_steps``).
         """
         B, T, _ = x.shape
+        if self.time_key is not None and steps is None:
+            raise DataError("GatedMemory.read_parallel: memory.time_tag tags each token's key with its write step; pass "
+                            "steps=(B, T) episode step indices (the batch's timestep)")
         raw, evict, n_evicted = self.bank_masks(written, init)  # (B,T,S), (B,T,S), (B,T); S = P + T candidates
         cand = gamma if init is None else torch.cat([init.tokens.to(gamma.dtype), gamma], 1)  # (B, S, D_m)
         S = cand.shape[1]
@@ -269,7 +293,11 @@ class GatedMemory(nn.Module):
         has_summary = n_evicted > 0  # (B, T)
         summary = summary + self.summary_embed
         q = self.q(x).view(B, T, self.h, self.dh)  # (B, T, H, dh)
-        k = self.k(cand).view(B, S, self.h, self.dh)  # (B, S, H, dh)   keys of the raw candidates (index c)
+        k = self.k(cand)  # (B, S, attn)   keys of the raw candidates (index c)
+        if self.time_key is not None:  # + W_tau phi(write step of c)
+            cand_steps = steps if init is None else torch.cat([init.slot_steps, steps], 1)  # (B, S)
+            k = k + self.time_key(time_features(cand_steps).to(k.dtype))
+        k = k.view(B, S, self.h, self.dh)  # (B, S, H, dh)
         v = self.v(cand).view(B, S, self.h, self.dv)  # (B, S, H, dv)
         ks = self.k(summary).view(B, T, self.h, self.dh)  # (B, T, H, dh)  the summary slot of step t
         vs = self.v(summary).view(B, T, self.h, self.dv)
@@ -336,7 +364,11 @@ class GatedMemory(nn.Module):
         valid = state.valid_mask()  # (B, N)
         slots = state.tokens + state.summary_mask().unsqueeze(-1).to(state.tokens.dtype) * self.summary_embed
         q = self.q(x).view(B, self.h, self.dh)  # (B, H, dh)
-        k = self.k(slots).view(B, n, self.h, self.dh)  # (B, N, H, dh)
+        k = self.k(slots)  # (B, N, attn)
+        if self.time_key is not None:  # raw slots' keys + W_tau phi(write step); the summary slot is untagged
+            tag = self.time_key(time_features(state.slot_steps).to(k.dtype))  # (B, N, attn)
+            k = k + tag * state.raw_mask().unsqueeze(-1).to(k.dtype)
+        k = k.view(B, n, self.h, self.dh)  # (B, N, H, dh)
         v = self.v(slots).view(B, n, self.h, self.dv)  # (B, N, H, dv)
         logits = torch.einsum("bhd,bnhd->bhn", q, k) / math.sqrt(self.dh)  # (B, H, N)
         m = valid.unsqueeze(1)  # (B, 1, N)
