@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from himem import constants as C
-from himem.config import get_preset
+from himem.config import apply_overrides, get_preset
 from himem.data.synthetic import make_synthetic_store
 from himem.errors import ConfigError
 from himem.quickstart.ablations import (
@@ -189,6 +189,18 @@ class _FakeJob:
         if self.log is not None:
             self.log.append(f"done {self.name}")
         return self.value
+
+
+def test_variant_workers_keep_every_stage_to_their_share_of_the_cores():
+    """Two workers on 2 cores: each trains its own Stage II and its Stage III on 1 thread (not the machine's 2 each)."""
+    from himem.quickstart.run import worker_config
+
+    cfg = apply_overrides(get_preset("tiny"), [f"train{n}.threads=0" for n in (1, 2, 3)])  # 0 = every core
+    wcfg, threads = worker_config(cfg, par=2, cores=2)
+    assert threads == 1 and (wcfg.train1.threads, wcfg.train2.threads, wcfg.train3.threads) == (1, 1, 1)
+    wcfg, threads = worker_config(apply_overrides(cfg, ["train3.threads=8"]), par=3, cores=2)  # the field's budget wins
+    assert threads == 2 and wcfg.train2.threads == 2
+    assert cfg.train2.threads == 0  # the parent's config is not changed
 
 
 def test_a_free_worker_evaluates_a_finished_variant_while_others_train():

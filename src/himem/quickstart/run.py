@@ -246,8 +246,7 @@ class Pipeline:
         todo = [v for v in self.o.variants if not (self.done / f"stage3_{v}").exists()]
         par = min(self.o.parallel_variants, len(todo))
         if par > 1:
-            threads = max(1, (self.cfg.train3.threads or os.cpu_count() or 1) // par)
-            cfg = apply_overrides(self.cfg, [f"train3.threads={threads}"])
+            cfg, threads = worker_config(self.cfg, par, os.cpu_count() or 1)
             _say(f"stage3: {', '.join(todo)}, {par} at a time ({threads} thread(s) each) ...")
             with mp.get_context("spawn").Pool(par, initializer=watch_parent) as pool:
                 training = {v: pool.apply_async(_train_variant_job, (cfg, str(self.run), v, self.o.progress)) for v in todo}
@@ -378,11 +377,24 @@ def overlap_training_and_eval(training: dict, on_trained: Callable[[str, Any], N
     return timings
 
 
+def worker_config(cfg: HiMemConfig, par: int, cores: int) -> tuple[HiMemConfig, int]:
+    """The config a variant's worker trains with when ``par`` workers share ``cores``: (config, threads per worker).
+
+    Every stage the worker trains (its own Stage II where the variant has one, then Stage III) keeps to its share of
+    ``train3.threads`` (0 = every core): two workers at the machine's full thread count would run twice as many
+    threads as there are cores, which on 2 cores made each step ~10x slower.
+    """
+    threads = max(1, (cfg.train3.threads or cores) // par)
+    return apply_overrides(cfg, [f"train{n}.threads={threads}" for n in (1, 2, 3)]), threads
+
+
 def _train_variant_job(cfg: HiMemConfig, run: str, variant: str, progress: bool) -> tuple[str, float]:
     """One Stage III variant in a worker process (Pipeline.stage3): (final checkpoint, seconds)."""
     import torch
 
     torch.set_flush_denormal(True)  # process-wide, as in Pipeline.__init__
+    if cfg.train3.threads > 0:  # the worker's share of the cores, also for what runs before a trainer sets it
+        torch.set_num_threads(cfg.train3.threads)
     t0 = time.time()
     return str(train_variant(cfg, Path(run), variant, progress=progress)), time.time() - t0
 
