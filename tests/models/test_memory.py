@@ -127,7 +127,7 @@ def test_null_slot_lets_the_read_count_identical_tokens():
 
 def test_time_tag_starts_as_the_paper_read_and_needs_the_steps():
     """memory.time_tag: W_tau starts at zero, so the first read is the untagged one; without steps it is a named error."""
-    plain, tagged = make(n_max=8, seed=3), make(n_max=8, seed=3, time_tag=False)
+    plain = make(n_max=8, seed=3)
     tagged = GatedMemory(MemoryConfig(token_dim=DM, max_tokens=8, heads=2, attn_dim=8, gate_hidden=16, time_tag=True), D, DH, DL)
     tagged.load_state_dict(plain.state_dict(), strict=False)
     x, g, w = torch.randn(2, 9, D), torch.randn(2, 9, DM), torch.ones(2, 9, dtype=torch.bool)

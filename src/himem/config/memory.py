@@ -47,7 +47,9 @@ class MemoryConfig:
     time_tag: bool = False  # each raw token's retrieval key adds a learned linear map (zero at init) of sinusoidal
     #                         features of the episode step it was written at, so a query can ask for the tokens of an
     #                         episode phase (a cue shown only at the start) whatever they hold. The values are untagged,
-    #                         and so is the summary slot. False = the paper's keys W_k M, from the token alone
+    #                         and so is the summary slot. At inference the step is the bank's own count, which is the
+    #                         episode step when the model runs every step (the policy's default update_memory).
+    #                         False = the paper's keys W_k M, from the token alone
 
     def __post_init__(self):
         check(self.token_dim >= 1, "memory.token_dim", f"expected >= 1, got {self.token_dim}")
