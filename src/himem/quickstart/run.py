@@ -381,8 +381,8 @@ def worker_config(cfg: HiMemConfig, par: int, cores: int) -> tuple[HiMemConfig, 
     """The config a variant's worker trains with when ``par`` workers share ``cores``: (config, threads per worker).
 
     Every stage the worker trains (its own Stage II where the variant has one, then Stage III) keeps to its share of
-    ``train3.threads`` (0 = every core): two workers at the machine's full thread count would run twice as many
-    threads as there are cores, which on 2 cores made each step ~10x slower.
+    ``train3.threads`` (0 = every core): two workers at the machine's full thread count run twice as many threads
+    as there are cores, and on 2 cores a step is then about 10x slower (docs/quickstart.md).
     """
     threads = max(1, (cfg.train3.threads or cores) // par)
     return apply_overrides(cfg, [f"train{n}.threads={threads}" for n in (1, 2, 3)]), threads
