@@ -127,6 +127,10 @@ def test_options_are_checked_by_name():
         P.PeersOptions(quickstart=q, out=q, probe_steps=5, probe_warmup=5)
     with pytest.raises(ConfigError, match=r"--parallel: expected >= 1"):
         P.PeersOptions(quickstart=q, out=q, parallel=0)
+    with pytest.raises(ConfigError, match=r"--sizes: unknown sizes 'cpus'.*did you mean 'cpu'"):
+        P.PeersOptions(quickstart=q, out=q, sizes="cpus")
+    with pytest.raises(ConfigError, match=r"--tiny with --sizes cpu"):
+        P.PeersOptions(quickstart=q, out=q, sizes="cpu", tiny=True)
     assert P.PeersOptions(quickstart=q, out=q).batch() == 8 and P.PeersOptions(quickstart=q, out=q, tiny=True).batch() == 2
     assert [P.key_of("act", 1.0), P.key_of("act", 4.0), P.key_of("diffusion", 0.5)] == ["act", "act_4x", "diffusion_0.5x"]
 
@@ -174,6 +178,12 @@ def test_train_argv_carries_every_changed_flag_and_the_users_last(tmp_path):
     t = P.train_argv(env, P.PeersOptions(quickstart=tmp_path, out=tmp_path, tiny=True), "act", tmp_path, tmp_path, 3,
                      log_freq=1, save_freq=3)
     assert "--policy.dim_model=64" in t and "--batch_size=2" in t
+    cpu = P.PeersOptions(quickstart=tmp_path, out=tmp_path, sizes="cpu")
+    c = P.train_argv(env, cpu, "act", tmp_path, tmp_path, 3, log_freq=1, save_freq=3)
+    assert {"--policy.chunk_size=20", "--policy.n_action_steps=10", "--policy.optimizer_lr=1e-4"} <= set(c)
+    assert "--batch_size=8" in c and set(P.COMMON_FLAGS) <= set(c)
+    c = P.train_argv(env, cpu, "diffusion", tmp_path, tmp_path, 3, log_freq=1, save_freq=3)
+    assert "--policy.resize_shape=[64,64]" in c and "--policy.resize_shape=[96,96]" not in c and "--policy.horizon=16" in c
 
 
 def test_only_the_newest_lerobot_checkpoint_is_kept(tmp_path):
@@ -200,6 +210,12 @@ def test_markers_skip_finished_steps_and_a_changed_experiment_is_refused(tmp_pat
                                                policies=("act",), multipliers=(1.0, 2.0)))  # scheduling, more keys: fine
     with pytest.raises(ConfigError, match=r"another experiment \(batch_size: None -> 4\).*new --out"):
         P.check_same_experiment(s2, P.PeersOptions(quickstart=tmp_path / "q", out=tmp_path / "out", batch_size=4))
+    with pytest.raises(ConfigError, match=r"another experiment \(sizes: 'lerobot' -> 'cpu'\)"):
+        P.check_same_experiment(s2, P.PeersOptions(quickstart=tmp_path / "q", out=tmp_path / "out", sizes="cpu"))
+    # a run started before --sizes existed recorded no sizes: it trained LeRobot's, and resumes with the default
+    f = tmp_path / "out" / ".done" / "experiment.json"
+    f.write_text(json.dumps({k: v for k, v in json.loads(f.read_text()).items() if k != "sizes"}))
+    P.check_same_experiment(s2, o)
 
 
 def test_a_failed_job_is_named_with_the_end_of_its_log(tmp_path):
@@ -273,6 +289,9 @@ def test_the_report_has_every_table(tmp_path):
     assert "| HiMem-WAM | 2.0M | 10.00 ms | 9.00 ms | 12.00 ms | 10 (10.0 ms) | 1.00x |" in text
     assert "| ACT | 51.6M | 25.00 ms | 3.00 ms | 200.00 ms | 1 (220.0 ms) | 2.50x |" in text
     assert "Wall time of this command: 10.0 min." in text
+    assert "Peer sizes: LeRobot's defaults (`--sizes lerobot`)" in text
+    r["config"]["peers"] = {"sizes": "cpu", "tiny": False}
+    assert "Peer sizes: sized for a 2-core CPU (`--sizes cpu`)" in P.write_report(tmp_path, r).read_text()
 
 
 # ---- the whole command, --tiny --------------------------------------------------------------------------------------------

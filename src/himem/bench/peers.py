@@ -68,6 +68,22 @@ POLICY_FLAGS: dict[str, tuple[str, ...]] = {
     "diffusion": ("--policy.use_group_norm=true", "--policy.resize_shape=[96,96]", "--policy.crop_ratio=0.875",
                   "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10"),
 }
+# --sizes cpu: what a 2-core CPU can train within himem's budget (docs/peers.md, "CPU sizes", says why for each). ACT:
+# a 20-step chunk (2 s at the store's 10 fps) replanned every 10 steps, a transformer of half the width and depth (the
+# ResNet18 backbone stays), and lr 1e-4 for the whole network, since LeRobot's 1e-5 is the fine-tuning rate of an
+# ImageNet backbone and ours starts from scratch. Diffusion Policy: a 16-step horizon and 8 executed actions (the Diffusion
+# Policy paper's setting), a U-Net an eighth as wide, and frames resized to 64 px (a random 56 px crop: a 2x2 feature
+# map, at 0.6 s a step less than the 96 px of the default sizes).
+CPU_FLAGS: dict[str, tuple[str, ...]] = {
+    "act": ("--policy.chunk_size=20", "--policy.n_action_steps=10", "--policy.dim_model=256",
+            "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2", "--policy.n_vae_encoder_layers=2",
+            "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4"),
+    "diffusion": ("--policy.use_group_norm=true", "--policy.resize_shape=[64,64]", "--policy.crop_ratio=0.875",
+                  "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10", "--policy.horizon=16",
+                  "--policy.n_action_steps=8", "--policy.down_dims=[64,128,256]", "--policy.diffusion_step_embed_dim=64"),
+}
+SIZES = ("lerobot", "cpu")  # --sizes: LeRobot's default sizes (POLICY_FLAGS) or CPU_FLAGS
+SIZE_NAMES = {"lerobot": "LeRobot's defaults (`--sizes lerobot`)", "cpu": "sized for a 2-core CPU (`--sizes cpu`)"}
 # --tiny: envs/lerobot/smoke.sh's configurations (the plumbing in seconds; tests).
 TINY_FLAGS: dict[str, tuple[str, ...]] = {
     "act": ("--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.dim_model=64", "--policy.n_heads=2",
@@ -89,6 +105,7 @@ class PeersOptions:
     out: Path  # output directory (re-run the same command to resume)
     policies: tuple[str, ...] = POLICIES
     multipliers: tuple[float, ...] = (1.0, 4.0)  # budgets, as multiples of himem's training wall time
+    sizes: str = "lerobot"  # the peers' sizes: "lerobot" (LeRobot's defaults) or "cpu" (CPU_FLAGS)
     tiny: bool = False  # the smoke's tiny configurations at batch 2 (tests)
     lerobot_env: Path = Path(".venv-lerobot")  # the peer environment (make env-lerobot)
     parallel: int = 2  # trainings, probes and served evaluations at once (each with `threads` torch threads)
@@ -109,6 +126,10 @@ class PeersOptions:
     def __post_init__(self):
         self.quickstart, self.out, self.lerobot_env = Path(self.quickstart), Path(self.out), Path(self.lerobot_env)
         self.policies, self.multipliers = tuple(self.policies), tuple(float(m) for m in self.multipliers)
+        if self.sizes not in SIZES:
+            raise ConfigError(f"--sizes: unknown sizes {self.sizes!r}{closest(self.sizes, SIZES)}; valid: {', '.join(SIZES)}")
+        if self.tiny and self.sizes != "lerobot":
+            raise ConfigError(f"--tiny with --sizes {self.sizes}: --tiny is its own sizes (the smoke's); pass one of them")
         for p in self.policies:
             if p not in POLICIES:
                 raise ConfigError(f"--policies: unknown policy {p!r}{closest(p, POLICIES)}; valid: {', '.join(POLICIES)}")
@@ -296,7 +317,7 @@ def guarded(argv: list[str]) -> list[str]:
 
 # ---- lerobot-train: flags, logs, the budget arithmetic -----------------------------------------------------------------
 def policy_flags(opts: PeersOptions, policy: str) -> list[str]:
-    return [*(TINY_FLAGS if opts.tiny else POLICY_FLAGS)[policy]]
+    return [*(TINY_FLAGS if opts.tiny else CPU_FLAGS if opts.sizes == "cpu" else POLICY_FLAGS)[policy]]
 
 
 def train_argv(lr: LeRobotEnv, opts: PeersOptions, policy: str, dataset: Path, out: Path, steps: int, *, log_freq: int,
@@ -435,7 +456,7 @@ class Steps:
 
 # Options that change what is trained; a re-run with others is refused (policies and budgets may be added: each key has
 # its own markers; scheduling fields may change).
-EXPERIMENT_FIELDS = ("quickstart", "tiny", "batch_size", "probe_steps", "probe_warmup", "max_steps", "train_seconds",
+EXPERIMENT_FIELDS = ("quickstart", "sizes", "tiny", "batch_size", "probe_steps", "probe_warmup", "max_steps", "train_seconds",
                      "extra_flags")
 
 
@@ -447,6 +468,7 @@ def check_same_experiment(steps: Steps, opts: PeersOptions) -> None:
         atomic_write_text(f, json.dumps(now, indent=2))
         return
     before = json.loads(f.read_text())
+    before.setdefault("sizes", "lerobot")  # runs started before --sizes existed trained LeRobot's sizes
     diffs = [f"{k}: {a!r} -> {b!r}" for k, a, b in _dict_diff(before, now)]
     if diffs:
         raise ConfigError(f"--out {steps.out} was started as another experiment ({'; '.join(diffs)}). A re-run resumes the "
@@ -1022,6 +1044,11 @@ def latency_table(lat: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def sizes_name(peers: dict[str, Any]) -> str:
+    """The report's words for a run's peer sizes (its recorded options; runs from before --sizes trained LeRobot's)."""
+    return "the smoke's tiny configurations (`--tiny`)" if peers.get("tiny") else SIZE_NAMES[peers.get("sizes", "lerobot")]
+
+
 def write_report(out: Path, results: dict[str, Any]) -> Path:
     names = {k: name_of(k) for t in results["tasks"].values() for k in t["success"]}
     b = results["budgets"]
@@ -1031,6 +1058,8 @@ def write_report(out: Path, results: dict[str, Any]) -> Path:
               "and policy on its seeds (from 1,000,000), 95% Wilson intervals in brackets. HiMem-WAM and its ablations are "
               "the quickstart's own numbers; the peers were trained by `lerobot-train` on the same demonstrations, served by "
               "`envs/lerobot/serve_policy.py` and evaluated by the same evaluator."), "",
+             f"Peer sizes: {sizes_name(results['config'].get('peers', {}))} "
+             "(every lerobot-train flag is in results.json, `config.lerobot`).", "",
              "## Closed-loop success", "", results_table(results, names), ""]
     cs = cue_swap_table(results, names)
     if cs:
@@ -1099,14 +1128,16 @@ def run(opts: PeersOptions) -> Path:
     report = write_report(p.out, results)
     p.steps.record_wall()
     if opts.publish:
-        dest = publish(p.out / "results.json")
+        dest = publish(p.out / "results.json", opts.sizes)
         _say(f"published {dest}")
     _say(f"report: {report}")
     return report
 
 
-def publish(results: Path) -> Path:
-    """Copy a finished run's results.json to the repository's benchmarks/results/peers.json."""
-    dest = envs_lerobot().parents[1] / "benchmarks" / "results" / "peers.json"
+def publish(results: Path, sizes: str = "lerobot") -> Path:
+    """Copy a finished run's results.json to the repository's benchmarks/results/peers.json (peers_cpu.json for
+    --sizes cpu, so that both tables stay)."""
+    name = "peers.json" if sizes == "lerobot" else f"peers_{sizes}.json"
+    dest = envs_lerobot().parents[1] / "benchmarks" / "results" / name
     atomic_write_text(dest, Path(results).read_text())
     return dest

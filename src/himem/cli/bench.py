@@ -63,6 +63,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     pe.add_argument("--out", default="runs/peers", help="output directory (re-run the same command to resume)")
     pe.add_argument("--policies", default="act,diffusion", help="comma list of act, diffusion")
     pe.add_argument("--multipliers", default="1,4", help="training budgets as multiples of himem's training wall time")
+    pe.add_argument("--sizes", default="lerobot", help="the peers' sizes: lerobot (LeRobot's defaults) or cpu (sized for "
+                                                      "a 2-core CPU at himem's budget; docs/peers.md)")
     pe.add_argument("--tiny", action="store_true", help="envs/lerobot/smoke.sh's tiny configurations at batch 2 (tests)")
     pe.add_argument("--lerobot-env", default=".venv-lerobot", help="the LeRobot environment (make env-lerobot)")
     pe.add_argument("--parallel", type=int, default=2, help="trainings (and served evaluations) at once")
@@ -139,7 +141,7 @@ def _peers(args: argparse.Namespace) -> int:
     flags = {pol: shlex.split(getattr(args, f"{pol}_flags")) for pol in ("act", "diffusion") if getattr(args, f"{pol}_flags")}
     opts = PeersOptions(quickstart=Path(args.quickstart), out=Path(args.out),
                         policies=tuple(x.strip() for x in args.policies.split(",") if x.strip()), multipliers=multipliers,
-                        tiny=args.tiny, lerobot_env=Path(args.lerobot_env), parallel=args.parallel, threads=args.threads,
+                        sizes=args.sizes, tiny=args.tiny, lerobot_env=Path(args.lerobot_env), parallel=args.parallel, threads=args.threads,
                         batch_size=args.batch_size, probe_steps=args.probe_steps, probe_warmup=args.probe_warmup,
                         max_steps=args.max_steps, train_seconds=args.train_seconds,
                         checkpoint_minutes=args.checkpoint_minutes, videos=args.videos,
