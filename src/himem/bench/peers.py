@@ -1058,8 +1058,8 @@ def write_report(out: Path, results: dict[str, Any]) -> Path:
               "and policy on its seeds (from 1,000,000), 95% Wilson intervals in brackets. HiMem-WAM and its ablations are "
               "the quickstart's own numbers; the peers were trained by `lerobot-train` on the same demonstrations, served by "
               "`envs/lerobot/serve_policy.py` and evaluated by the same evaluator."), "",
-             f"Peer sizes: {sizes_name(results['config'].get('peers', {}))} "
-             "(every lerobot-train flag is in results.json, `config.lerobot`).", "",
+             (f"Peer sizes: {sizes_name(results['config'].get('peers', {}))} "
+              "(every lerobot-train flag is in results.json, `config.lerobot`)."), "",
              "## Closed-loop success", "", results_table(results, names), ""]
     cs = cue_swap_table(results, names)
     if cs:
