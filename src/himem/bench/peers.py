@@ -68,12 +68,12 @@ POLICY_FLAGS: dict[str, tuple[str, ...]] = {
     "diffusion": ("--policy.use_group_norm=true", "--policy.resize_shape=[96,96]", "--policy.crop_ratio=0.875",
                   "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10"),
 }
-# --sizes cpu: what a 2-core CPU can train within himem's budget (docs/peers.md, "CPU sizes", says why for each). ACT:
-# a 20-step chunk (2 s at the store's 10 fps) replanned every 10 steps, a transformer of half the width and depth (the
-# ResNet18 backbone stays), and lr 1e-4 for the whole network, since LeRobot's 1e-5 is the fine-tuning rate of an
-# ImageNet backbone and ours starts from scratch. Diffusion Policy: a 16-step horizon and 8 executed actions (the Diffusion
-# Policy paper's setting), a U-Net an eighth as wide, and frames resized to 64 px (a random 56 px crop: a 2x2 feature
-# map, at 0.6 s a step less than the 96 px of the default sizes).
+# --sizes cpu: what a 2-core CPU can train within himem's budget (docs/peers.md, "`--sizes cpu`", says why for each and
+# what was measured). ACT: a 20-step chunk (2 s at the store's 10 fps) replanned every 10 steps, a transformer of half
+# the width and depth (the ResNet18 backbone stays), and lr 1e-4 for the whole network, since LeRobot's 1e-5 is the
+# fine-tuning rate of an ImageNet backbone and ours starts from scratch. Diffusion Policy: a 16-step horizon and 8
+# executed actions (the Diffusion Policy paper's setting), a U-Net an eighth as wide, and frames resized to 64 px (a
+# random 56 px crop: a 2x2 feature map for the spatial softmax, at under two thirds of the default sizes' 96 px cost).
 CPU_FLAGS: dict[str, tuple[str, ...]] = {
     "act": ("--policy.chunk_size=20", "--policy.n_action_steps=10", "--policy.dim_model=256",
             "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2", "--policy.n_vae_encoder_layers=2",
