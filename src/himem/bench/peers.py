@@ -57,33 +57,38 @@ REPO_ID = "local/himem_quickstart"  # lerobot-train's --dataset.repo_id (any nam
 # Every lerobot-train flag that differs from LeRobot's defaults, for all policies (docs/peers.md says why for each).
 COMMON_FLAGS = ("--dataset.video_backend=pyav", "--policy.device=cpu", "--policy.push_to_hub=false",
                 "--policy.pretrained_backbone_weights=null", "--wandb.enable=false", "--num_workers=0")
+
+
+def _diffusion_flags(px: int) -> tuple[str, ...]:
+    """Diffusion Policy's flags at every size but the smoke's: GroupNorm, frames resized to ``px`` and cropped to 87.5%,
+    DDIM with 10 denoising steps."""
+    return ("--policy.use_group_norm=true", f"--policy.resize_shape=[{px},{px}]", "--policy.crop_ratio=0.875",
+            "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10")
+
+
 # Per policy, at LeRobot's default sizes. Diffusion Policy: GroupNorm (BatchNorm fails on ResNet18's 1x1 feature map of
 # a 32 px frame, and LeRobot allows GroupNorm only without pretrained weights); frames resized to 96 px and randomly
 # cropped to 84 px in training (the Diffusion Policy paper's PushT setting), because at 32 px ResNet18's 1x1 feature
 # map makes the spatial softmax's keypoints a constant: the policy would not see the images at all; and DDIM with 10
 # denoising steps at inference (the paper's real-robot setting; training is the same, as DDIM adds noise as DDPM
 # does), because LeRobot's 100 DDPM passes of its U-Net outlast the client's reply timeout on a CPU (docs/peers.md).
-POLICY_FLAGS: dict[str, tuple[str, ...]] = {
-    "act": (),
-    "diffusion": ("--policy.use_group_norm=true", "--policy.resize_shape=[96,96]", "--policy.crop_ratio=0.875",
-                  "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10"),
-}
+POLICY_FLAGS: dict[str, tuple[str, ...]] = {"act": (), "diffusion": _diffusion_flags(96)}
 # --sizes cpu: what a 2-core CPU can train within himem's budget (docs/peers.md, "`--sizes cpu`", says why for each and
 # what was measured). ACT: a 20-step chunk (2 s at the store's 10 fps) replanned every 10 steps, a transformer of half
 # the width and depth (the ResNet18 backbone stays), and lr 1e-4 for the whole network, since LeRobot's 1e-5 is the
 # fine-tuning rate of an ImageNet backbone and ours starts from scratch. Diffusion Policy: a 16-step horizon and 8
 # executed actions (the Diffusion Policy paper's setting), a U-Net an eighth as wide, and frames resized to 64 px (a
-# random 56 px crop: a 2x2 feature map for the spatial softmax, at under two thirds of the default sizes' 96 px cost).
+# random 56 px crop: a 2x2 feature map for the spatial softmax, cheaper than the default sizes' 96 px).
 CPU_FLAGS: dict[str, tuple[str, ...]] = {
     "act": ("--policy.chunk_size=20", "--policy.n_action_steps=10", "--policy.dim_model=256",
             "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2", "--policy.n_vae_encoder_layers=2",
             "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4"),
-    "diffusion": ("--policy.use_group_norm=true", "--policy.resize_shape=[64,64]", "--policy.crop_ratio=0.875",
-                  "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10", "--policy.horizon=16",
-                  "--policy.n_action_steps=8", "--policy.down_dims=[64,128,256]", "--policy.diffusion_step_embed_dim=64"),
+    "diffusion": (*_diffusion_flags(64), "--policy.horizon=16", "--policy.n_action_steps=8",
+                  "--policy.down_dims=[64,128,256]", "--policy.diffusion_step_embed_dim=64"),
 }
-SIZES = ("lerobot", "cpu")  # --sizes: LeRobot's default sizes (POLICY_FLAGS) or CPU_FLAGS
+# --sizes: LeRobot's default sizes (POLICY_FLAGS) or CPU_FLAGS, with the report's words for each
 SIZE_NAMES = {"lerobot": "LeRobot's defaults (`--sizes lerobot`)", "cpu": "sized for a 2-core CPU (`--sizes cpu`)"}
+SIZES = tuple(SIZE_NAMES)
 # --tiny: envs/lerobot/smoke.sh's configurations (the plumbing in seconds; tests).
 TINY_FLAGS: dict[str, tuple[str, ...]] = {
     "act": ("--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.dim_model=64", "--policy.n_heads=2",
