@@ -196,6 +196,27 @@ def test_only_the_newest_lerobot_checkpoint_is_kept(tmp_path):
     assert sorted(x.name for x in c.iterdir()) == ["000200", "000300", "last"]
 
 
+def test_a_training_started_again_from_step_0_drops_the_wall_time_it_throws_away(tmp_path):
+    pe = P.Peers.__new__(P.Peers)  # only what _train_job reads: no quickstart needed
+    pe.o = P.PeersOptions(quickstart=tmp_path / "q", out=tmp_path / "out", progress=False)
+    pe.out, pe.dataset, pe.lr = pe.o.out, tmp_path / "lerobot", P.lerobot_env(_fake_env(tmp_path / "env"))
+    plan = {"steps": 100, "save_freq": 10, "planned_wall_s": 60.0}
+    wall = pe.out / "train" / "act.wall.json"
+    (pe.out / "train" / "act").mkdir(parents=True)  # a training killed before its first checkpoint
+    wall.write_text(json.dumps({"segments": [{"start": "earlier", "from_step": 0, "seconds": 300.0}]}))
+    pe._train_job("act", "act", plan, 1).on_poll(5.0)
+    assert [s["seconds"] for s in json.loads(wall.read_text())["segments"]] == [5.0]
+    assert not (pe.out / "train" / "act").exists()  # LeRobot refuses an existing output_dir
+    # one killed after a checkpoint resumes from it: the segment that trained those steps is kept
+    ck = pe.out / "train" / "act" / "checkpoints"
+    (ck / "000010" / "pretrained_model").mkdir(parents=True)
+    (ck / "last").symlink_to("000010")
+    job = pe._train_job("act", "act", plan, 1)
+    job.on_poll(7.0)
+    assert "--resume=true" in job.argv
+    assert [(s["from_step"], s["seconds"]) for s in json.loads(wall.read_text())["segments"]] == [(0, 5.0), (10, 7.0)]
+
+
 # ---- markers and the experiment --------------------------------------------------------------------------------------------
 def test_markers_skip_finished_steps_and_a_changed_experiment_is_refused(tmp_path, monkeypatch):
     calls = []

@@ -641,8 +641,10 @@ class Peers:
             argv = [str(self.lr.train), "--resume=true",
                     f"--config_path={d / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}"]
             _say(f"train {key}: resuming from step {resume_from} of {steps}")
-        elif d.exists():
-            shutil.rmtree(d)  # started, no checkpoint yet: LeRobot refuses an existing output_dir
+        else:  # a fresh start: what earlier segments trained (no checkpoint kept it) is thrown away with their wall time
+            wall["segments"] = []
+            if d.exists():
+                shutil.rmtree(d)  # started, no checkpoint yet: LeRobot refuses an existing output_dir
         wall["segments"].append({"start": time.strftime("%Y-%m-%d %H:%M:%S"), "from_step": resume_from or 0, "seconds": 0.0})
         last_say = [0.0]
 
