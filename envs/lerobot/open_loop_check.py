@@ -33,6 +33,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", default="0,300,700,1100")
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--hold-tolerance", type=float, default=0.01,
+                    help="the suite's red-lamp rule: a motion above this (m, any axis) or a grip change fails")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -58,10 +60,13 @@ def main(argv=None) -> int:
         pred, true = np.array(pred), np.array(true)
         rows.append({"episode": ep, "task": f["task"], "steps": len(idx),
                      "mae": np.abs(pred - true).mean(0).round(5).tolist(),
-                     "mean_action_mae": np.abs(mean - true).mean(0).round(5).tolist()})
-    print("| episode | steps | policy MAE per action dim | mean-action MAE |\n|---|---:|---|---|")
+                     "mean_action_mae": np.abs(mean - true).mean(0).round(5).tolist(),
+                     **opening_hold(pred, true, a.hold_tolerance)})
+    print("| episode | steps | policy MAE per action dim | mean-action MAE | opening hold: steps, broken by motion / grip |"
+          "\n|---|---:|---|---|---|")
     for r in rows:
-        print(f"| {r['episode']} | {r['steps']} | {r['mae']} | {r['mean_action_mae']} |")
+        print(f"| {r['episode']} | {r['steps']} | {r['mae']} | {r['mean_action_mae']} | {r['hold_steps']}, "
+              f"{r['hold_broken_motion']} / {r['hold_broken_grip']} |")
     pol = np.mean([r["mae"] for r in rows], 0)
     base = np.mean([r["mean_action_mae"] for r in rows], 0)
     print(f"| all | | {pol.round(5).tolist()} | {base.round(5).tolist()} |")
@@ -69,6 +74,18 @@ def main(argv=None) -> int:
         a.json.write_text(json.dumps({"policy_dir": a.policy_dir, "dataset": a.dataset, "episodes": rows,
                                       "mae": pol.tolist(), "mean_action_mae": base.tolist()}, indent=2))
     return 0
+
+
+def opening_hold(pred: np.ndarray, true: np.ndarray, tol: float) -> dict:
+    """The episode's opening steps where the demonstration stands still (the suite's first red lamp: zero motion, the
+    grip unchanged), and how many of the policy's actions there would fail the hold: a motion above ``tol`` on any
+    axis, or a grip (the last dim's sign) other than the recorded one."""
+    still = np.abs(true[:, :3]).max(1) <= 1e-6  # (T,)
+    n = int(np.argmin(still)) if not still.all() else len(still)  # the still prefix
+    motion = np.abs(pred[:n, :3]).max(1) > tol if n else np.zeros(0, bool)
+    grip = (pred[:n, -1] > 0) != (true[:n, -1] > 0)
+    return {"hold_steps": n, "hold_broken_motion": int(motion.sum()), "hold_broken_grip": int(grip.sum()),
+            "hold_first_break": int(np.argmax(motion | grip)) if (motion | grip).any() else None}
 
 
 if __name__ == "__main__":
