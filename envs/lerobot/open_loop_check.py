@@ -7,7 +7,9 @@ observations through the serving adapter (``serve_policy.LeRobotServedPolicy``, 
 the wire); its actions are compared with the recorded ones, per action dimension, as the mean absolute error, beside
 the error of always answering the dataset's mean action. A policy that has learned the demonstrations is well below
 that baseline on its own training episodes; one at the baseline predicts the mean (undertrained, or observations that
-do not reach it). Prints a table and, with ``--json``, writes it.
+do not reach it). Each episode's opening hold (the still steps before the suite's first red lamp ends) is checked
+too: how many of the policy's actions there would fail the suite's hold rule. Prints a table and, with ``--json``,
+writes it.
 """
 
 from __future__ import annotations

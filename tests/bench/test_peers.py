@@ -217,6 +217,26 @@ def test_a_training_started_again_from_step_0_drops_the_wall_time_it_throws_away
     assert [(s["from_step"], s["seconds"]) for s in json.loads(wall.read_text())["segments"]] == [(0, 5.0), (10, 7.0)]
 
 
+def test_the_open_loop_check_counts_the_actions_that_would_break_the_opening_hold():
+    import importlib.util
+
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location("open_loop_check", ROOT / "envs" / "lerobot" / "open_loop_check.py")
+    ol = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ol)  # lerobot is imported inside main() only
+    true = np.zeros((6, 4))
+    true[:, 3] = -1.0  # gripper open
+    true[4:, 0] = 0.02  # the demonstration stands still for 4 steps, then moves
+    pred = true.copy()
+    pred[1, 1] = 0.011  # a motion above 1 cm during the hold
+    pred[3, 3] = 0.5  # a grip change during the hold
+    pred[5, 3] = 0.5  # after the hold: not counted
+    assert ol.opening_hold(pred, true, 0.01) == {"hold_steps": 4, "hold_broken_motion": 1, "hold_broken_grip": 1,
+                                                 "hold_first_break": 1}
+    assert ol.opening_hold(true, true, 0.01)["hold_first_break"] is None
+
+
 # ---- markers and the experiment --------------------------------------------------------------------------------------------
 def test_markers_skip_finished_steps_and_a_changed_experiment_is_refused(tmp_path, monkeypatch):
     calls = []
@@ -398,6 +418,8 @@ def test_tiny_peers_end_to_end_and_resume(tmp_path):
     assert r3.returncode == 0, r3.stdout[-3000:] + r3.stderr[-3000:]
     ol = json.loads(oj.read_text())
     assert [e["episode"] for e in ol["episodes"]] == [0, 1] and len(ol["mae"]) == len(ol["mean_action_mae"]) > 0
+    assert all(0 <= e["hold_steps"] <= 5 and e["hold_broken_motion"] + e["hold_broken_grip"] <= 2 * e["hold_steps"]
+               for e in ol["episodes"])
 
 
 def test_the_served_policys_reply_timeout_comes_from_the_environment(monkeypatch):
