@@ -48,6 +48,7 @@ OBS_TOKENS = "observation.tokens"  # (B, T, N, D) encoder tokens (ObservationEnc
 OBS_FEATURES = "observation.features"  # (B, T, D) cached encoder output x_t (frozen encoder; artifacts.caches.FeatureSource)
 OBS_FEATURE_TOKENS = "observation.feature_tokens"  # (B, T, N, D) cached encoder tokens (policy.planner_obs_tokens)
 OBS_CONV_STEM = "observation.conv_stem"  # (B, T, V, C, h, w) cached map after the frozen conv stages (finetune.freeze_conv_stages)
+OBS_SPATIAL_READOUT = "observation.spatial_readout"  # (B, T, V, Q*5) cached pixel-query readout (frozen attention; artifacts.caches.ReadoutSource)
 OBS_SPATIAL_MAP = "observation.spatial_map"  # (B, T, V, C, h, w) encoder feature map read by memory.spatial_read
 
 # ---- the grounding warmup's frames (himem.data.grounding.GroundingFrames, himem.models.grounding) --------------------

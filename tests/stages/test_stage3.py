@@ -361,3 +361,68 @@ def test_conv_stem_cache_matches_the_live_encoder_and_is_used_by_train(tmp_path)
     # the pass was kept on disk under RUN/cache/stem, one file per training episode, for a resume to read back
     files = list((run / "cache" / "stem").glob("*/*.npz"))
     assert len(files) == len(config["_stage3"]["train_episodes"])
+
+
+def test_pixel_query_readout_cache_matches_the_live_encoder_and_trains_without_frames(tmp_path):
+    """With policy.ground_freeze the pixel query's attention is fixed: Stage III computes its readout once per frame
+    (himem.artifacts.caches.ReadoutSource). A pass on it equals the pass on the frames, the readout MLP after it still
+    trains, and with the conv stem cached too the batches carry no frames."""
+    from torch.utils.data import default_collate
+
+    from himem.artifacts.caches import ReadoutSource
+    from himem.data.normalize import load_or_compute_stats
+    from himem.data.store import EpisodeStore
+    from himem.train.checkpoint import load_checkpoint, save_safetensors
+
+    cfg, sources = setup(tmp_path)
+    cfg.finetune = dataclasses.replace(cfg.finetune, freeze_conv_stages=1)
+    cfg.policy = dataclasses.replace(cfg.policy, spatial_source="pixels", spatial_queries=2, spatial_palette=4,
+                                     ground_steps=1, ground_freeze=True)
+    assert stage3.use_readout_cache(cfg) and stage3.use_stem_cache(cfg) and not stage3.needs_frames(cfg)
+    unfrozen = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, ground_freeze=False, ground_steps=0))
+    assert not stage3.use_readout_cache(unfrozen) and stage3.needs_frames(unfrozen)  # a training attention: live
+    store = EpisodeStore(cfg.data.store)
+    stats = load_or_compute_stats(store)
+    torch.manual_seed(0)
+    model = stage3.build_model(cfg, store).eval()
+    eps = store.episode_indices()
+    stem = StemSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, 1, eps)
+    readout = ReadoutSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, eps)
+    T, V = store.info(0).length, len(cfg.data.cameras)
+    assert readout.rows[0].shape == (T, V, 2 * 5) and readout.rows[0].dtype == np.float32
+    ds_img = stage3.build_dataset(cfg, store, stats, eps, {**sources, **stem.sources()})
+    ds_cached = stage3.build_dataset(cfg, store, stats, eps, {**sources, **stem.sources(), **readout.sources()})
+    ds_cached.drop_images()
+    idx = [0, 5, 25]
+    b_img, b_cached = default_collate([ds_img[i] for i in idx]), default_collate([ds_cached[i] for i in idx])
+    assert C.OBS_IMAGES not in b_cached and C.OBS_SPATIAL_READOUT in b_cached
+    with torch.no_grad():
+        p1, _, _ = model.run_parallel(b_img, teacher=True)
+        p2, _, _ = model.run_parallel(b_cached, teacher=True)
+    torch.testing.assert_close(p2.x, p1.x, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(p2.act.actions, p1.act.actions, atol=1e-5, rtol=1e-5)
+    shifted = b_cached | {C.OBS_SPATIAL_READOUT: b_cached[C.OBS_SPATIAL_READOUT] + 1}
+    with torch.no_grad():
+        assert not torch.equal(p2.x, model.run_parallel(shifted, teacher=True)[0].x)  # the readout is what is read
+    # the readout MLP gets gradient on the cached pass; the frozen attention and text encoder get none
+    model.train()
+    loss, _ = model(b_cached)
+    loss.backward()
+    sp = model.encoder.spatial
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in sp.out.parameters())
+    assert sp.query.weight.grad is None and all(p.grad is None for p in model.encoder.text.parameters())
+    # a readout in a batch of a model whose attention trains is a named error
+    with pytest.raises(DataError, match="ground_freeze"):
+        stage3.build_model(unfrozen, store).run_parallel(b_cached, teacher=True)
+    # stage3.train trains on the caches, without frames, and resumes
+    run = tmp_path / "run"
+    s2 = {k: v for k, v in model.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
+    save_safetensors(run / "stage2" / "model.safetensors", s2)
+    (run / "stage2" / "config.json").write_text("{}")
+    stage3.train(cfg, run, progress=False, stop_at=1, sources=sources)
+    ck = stage3.train(cfg, run, resume=True, progress=False, sources=sources)
+    state, config, _ = load_checkpoint(ck)
+    assert config["_stage3"]["readout_cache"] is True and config["_stage3"]["frames_in_batches"] is False
+    assert ck.name == "step_000002"
+    assert torch.equal(state["encoder.spatial.query.weight"], s2["encoder.spatial.query.weight"])
+    assert not torch.equal(state["encoder.spatial.out.0.weight"], s2["encoder.spatial.out.0.weight"])

@@ -3,8 +3,9 @@
     FeatureSource   x_t = E(o_t, p_t, l) (and the encoder tokens) of every step, in RAM (finetune.freeze_encoder)
     StemSource      the frozen conv stages' output of every frame (finetune.freeze_conv_stages), in RAM and, with a
                     cache directory, on disk: RUN/cache/stem/<key>/<episode>-<content hash>.npz
+    ReadoutSource   the frozen pixel query's readout of every frame (policy.ground_freeze), in RAM
 
-Both are PerStepSources a WindowDataset takes (``sources()``). The on-disk stem cache is keyed by the frozen weights
+All are PerStepSources a WindowDataset takes (``sources()``). The on-disk stem cache is keyed by the frozen weights
 (``stem_cache_key``) and each episode's content hash, so a file is only read back for the same weights and frames;
 it is safe to delete between runs.
 """
@@ -207,6 +208,53 @@ def _load_stem(path: Path, length: int, shape: tuple) -> np.ndarray | None:
     if row.dtype != np.float16 or row.shape != (length, *shape) or _digest(row) != digest:
         return None
     return row
+
+
+class ReadoutSource:
+    """The frozen pixel query's readout (``PixelQuery.readout``: per query the soft-argmax (x, y) and the attended RGB)
+    of every frame under its episode's instruction: a PerStepSource of (T, V, Q*5) float32 rows, in RAM.
+
+    With policy.ground_freeze the text encoder and the pixel query's attention keep the grounding warmup's weights,
+    so what the attention reads is a fixed function of the frame and the instruction; only the readout MLP after it
+    trains. Stage III computes it once per frame here instead of at every step, as ``StemSource`` does for the frozen
+    conv stages; with both caches a training batch needs no frames. Frames go through the sampler's own
+    ``frames_to_tensor``, so the rows are what the live encoder computes on a batch (tested). A pass costs about one
+    training epoch's pixel-query forward, and is redone by each process (it is not kept on disk).
+    """
+
+    def __init__(self, encoder, store: EpisodeStore, cameras, image_size: int, episodes, batch_steps: int = 64,
+                 progress: bool = False, frames_of: Callable[[int], np.ndarray] | None = None):
+        """``frames_of(i) -> (T, V, H, W, 3)`` uint8 supplies an episode's frames (by default read from ``store``)."""
+        import torch
+
+        if frames_of is None:
+            def frames_of(i):
+                return stack_views(store.read_episode(i, cameras=cameras), cameras, image_size)
+
+        query, text = encoder.spatial, encoder.text
+        device = next(encoder.parameters()).device
+        self.rows: dict[int, np.ndarray] = {}
+        modes = (query.training, text.training)
+        query.eval()
+        text.eval()
+        with torch.no_grad():
+            conds: dict[str, torch.Tensor] = {}
+            for i in _episode_bar([int(i) for i in episodes], "stage3/pixel query", progress):
+                instruction = store.info(i).instruction
+                if instruction not in conds:
+                    conds[instruction] = text([instruction])  # (1, D)
+                frames = frames_of(i)  # (T, V, H, W, 3)
+                out = []
+                for a in range(0, len(frames), batch_steps):
+                    img = frames_to_tensor(frames[a : a + batch_steps], image_size).to(device).flatten(0, 1)  # (n*V, 3, S, S)
+                    r = query.readout(img, conds[instruction].expand(img.shape[0], -1))  # (n*V, Q*5)
+                    out.append(r.reshape(-1, len(cameras), r.shape[-1]).float().cpu().numpy())
+                self.rows[i] = np.concatenate(out)  # (T, V, Q*5)
+        query.train(modes[0])
+        text.train(modes[1])
+
+    def sources(self) -> dict:
+        return {C.OBS_SPATIAL_READOUT: _ArraySource(self.rows)}
 
 
 class _ArraySource:

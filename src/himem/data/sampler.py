@@ -10,6 +10,7 @@ the episode (Z^l has T-1); each source gets its own row mask (``constants.mask_k
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -110,6 +111,12 @@ class WindowDataset(Dataset):
         if ep is None or not self.load_images:
             ep = self.store.read_episode(i, cameras=self.cameras)
         return stack_views(ep, self.cameras, self.S)
+
+    def drop_images(self) -> None:
+        """Stop loading frames (items carry no ``observation.images``) and free the ones held in RAM: for training on
+        cached encoder passes that replace every read of the frames (Stage III's conv-stem and pixel-query caches)."""
+        self.load_images = False
+        self._mem = {i: dataclasses.replace(ep, images={}) for i, ep in self._mem.items()}
 
     def item_lengths(self) -> list[int]:
         """Valid (unpadded) steps of every item, in index order (for length-grouped batches)."""

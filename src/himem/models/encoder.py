@@ -35,7 +35,7 @@ from himem.models.vision import ConvEncoder
 class EncoderOutput:
     x: Tensor  # (B, T, D) fused state x_t
     tokens: Tensor  # (B, T, N, D) the tokens fused into x_t
-    spatial_map: Tensor  # (B, T, V, C, h, w) the policy.spatial_stage feature map of every view
+    spatial_map: Tensor | None  # (B, T, V, C, h, w) the policy.spatial_stage feature map of every view (None: no frames given)
 
 
 class SpatialQuery(nn.Module):
@@ -119,7 +119,19 @@ class PixelQuery(nn.Module):
         self.log_scale = nn.Parameter(torch.tensor(1.0))  # attention temperature
         self.out = nn.Sequential(nn.Linear(queries * 5, dim), nn.SiLU(), nn.Linear(dim, dim), nn.LayerNorm(dim))
 
-    def forward(self, images: Tensor, cond: Tensor, return_attention: bool = False, return_colour: bool = False):
+    @property
+    def readout_dim(self) -> int:
+        """Width of ``readout``: (x, y, r, g, b) per query."""
+        return self.queries * 5
+
+    def readout(self, images: Tensor, cond: Tensor) -> Tensor:
+        """What the attention reads, before the trainable readout MLP ``out``: (N, Q*5), per query its soft-argmax (x, y)
+        then its attended RGB. ``forward`` is ``out(readout(...))``; with the attention frozen (policy.ground_freeze) this
+        part is fixed per frame and instruction, so Stage III computes it once (``artifacts.caches.ReadoutSource``)."""
+        return self.forward(images, cond, readout_only=True)
+
+    def forward(self, images: Tensor, cond: Tensor, return_attention: bool = False, return_colour: bool = False,
+                readout_only: bool = False):
         N, _, h, w = images.shape
         if N % self.cameras or h * w != self.pos.shape[-1]:
             raise DataError(f"PixelQuery: expected (M*V, 3, H, W) with V={self.cameras} and H*W={self.pos.shape[-1]}, "
@@ -155,6 +167,8 @@ class PixelQuery(nn.Module):
         grid = torch.stack([xs.flatten(), ys.flatten()], -1).to(images.dtype)  # (h*w, 2)
         xy = att @ grid  # (N, Q, 2) soft-argmax position in [-1, 1]
         rgb = torch.einsum("nqp,ncp->nqc", att, pix)  # (N, Q, 3) attended colour
+        if readout_only:
+            return torch.cat([xy, rgb], -1).flatten(1)  # (N, Q*5)
         tok = self.out(torch.cat([xy, rgb], -1).flatten(1))  # (N, D)
         if return_colour:  # query 0's attended palette distribution (N, K): the grounding warmup's colour target
             if not self.palette_size:
@@ -293,14 +307,14 @@ class ObservationEncoder(nn.Module):
         readouts = (self.spatial is not None) + (self.spatial_stage_query is not None)
         return (1 + readouts) * self.cameras + 2
 
-    def forward(self, images: Tensor, proprio: Tensor, instructions: list[str], return_tokens: bool = False,
-                mask: Tensor | None = None, stem: Tensor | None = None):
+    def forward(self, images: Tensor | None, proprio: Tensor, instructions: list[str], return_tokens: bool = False,
+                mask: Tensor | None = None, stem: Tensor | None = None, spatial_readout: Tensor | None = None):
         """images (B, T, V, 3, H, W) in [0, 1], proprio (B, T, P), instructions len B -> x (B, T, D) [, tokens (B, T, N, D)]."""
-        out = self.encode(images, proprio, instructions, mask=mask, stem=stem)
+        out = self.encode(images, proprio, instructions, mask=mask, stem=stem, spatial_readout=spatial_readout)
         return (out.x, out.tokens) if return_tokens else out.x
 
-    def encode(self, images: Tensor, proprio: Tensor, instructions: list[str], mask: Tensor | None = None,
-               stem: Tensor | None = None) -> EncoderOutput:
+    def encode(self, images: Tensor | None, proprio: Tensor, instructions: list[str], mask: Tensor | None = None,
+               stem: Tensor | None = None, spatial_readout: Tensor | None = None) -> EncoderOutput:
         """Everything the encoder computes: x (B, T, D), tokens (B, T, N, D), the spatial-stage map (B, T, V, C, h, w).
 
         ``mask`` (B, T) bool, optional: the steps that lie inside the episode. The frames of the other (padded) steps
@@ -312,25 +326,45 @@ class ObservationEncoder(nn.Module):
         ``stem`` (B, T, V, C, h, w), optional: the ConvEncoder's map after its first n stages (``vision.stem(frames, n)``,
         cached while those stages are frozen: finetune.freeze_conv_stages); the conv then runs from stage n on. The
         frames are still read by the pixel query.
+
+        ``spatial_readout`` (B, T, V, Q*5), optional: the pixel query's ``readout`` of every frame (cached while its
+        attention is frozen: policy.ground_freeze); only its readout MLP runs. With both a stem and a readout nothing
+        reads the frames: ``images`` may be None, and the output's ``spatial_map`` is then None too.
         """
-        if images.ndim != 6 or images.shape[2] != self.cameras:
+        if images is None:
+            if stem is None or (self.spatial is not None and spatial_readout is None) or self.spatial_stage_query is not None \
+                    or self.spatial_source != "pixels":
+                raise DataError("ObservationEncoder: images=None needs every frame-reading part cached: a conv stem (stem=) "
+                                "and, with a pixel query, its readout (spatial_readout=); pass the frames")
+            B, T = stem.shape[:2]
+        elif images.ndim != 6 or images.shape[2] != self.cameras:
             raise DataError(f"ObservationEncoder: images must be (B, T, V={self.cameras}, 3, H, W), got {tuple(images.shape)}; "
                             "data.cameras must list the views the policy was built with")
-        B, T = images.shape[:2]
+        else:
+            B, T = images.shape[:2]
+        if spatial_readout is not None:
+            if not isinstance(self.spatial, PixelQuery) or self.spatial_source != "pixels":
+                raise DataError("ObservationEncoder: spatial_readout is the pixel query's cached readout, but this encoder "
+                                f"has {type(self.spatial).__name__ if self.spatial is not None else 'no spatial query'} "
+                                "(policy.spatial_source=pixels makes one)")
+            if spatial_readout.shape != (B, T, self.cameras, self.spatial.readout_dim):
+                raise DataError(f"ObservationEncoder: spatial_readout must be (B={B}, T={T}, V={self.cameras}, "
+                                f"Q*5={self.spatial.readout_dim}), got {tuple(spatial_readout.shape)}; rebuild the cache "
+                                "with this policy config")
         if proprio.shape[:2] != (B, T) or proprio.shape[-1] != self.proprio_dim:
             raise DataError(f"ObservationEncoder: proprio must be (B={B}, T={T}, P={self.proprio_dim}), got {tuple(proprio.shape)}")
         if len(instructions) != B:
             raise DataError(f"ObservationEncoder: expected {B} instructions (one per sequence), got {len(instructions)}")
         lang = self.text(list(instructions))  # (B, D)
         l = lang[:, None, None].expand(B, T, 1, self.dim)  # (B, T, 1, D)
-        frames = images.flatten(0, 2)  # (B*T*V, 3, H, W), the view index fastest
+        frames = None if images is None else images.flatten(0, 2)  # (B*T*V, 3, H, W), the view index fastest
         keep = None  # indices of the frames that are encoded (None: all)
         if mask is not None:
             if mask.shape != (B, T):
                 raise DataError(f"ObservationEncoder: mask must be (B={B}, T={T}), got {tuple(mask.shape)}")
             if not bool(mask.all()):
                 keep = mask.bool().reshape(B * T, 1).expand(B * T, self.cameras).reshape(-1).nonzero().squeeze(1)  # (n,)
-                frames = frames[keep]  # (n, 3, H, W)
+                frames = None if frames is None else frames[keep]  # (n, 3, H, W)
 
         def scatter(t: Tensor) -> Tensor:  # (n, ...) -> (B*T*V, ...), zeros at the frames not encoded
             return t if keep is None else t.new_zeros((B * T * self.cameras, *t.shape[1:])).index_copy(0, keep, t)
@@ -351,16 +385,24 @@ class ObservationEncoder(nn.Module):
         if self.spatial is not None:
             cond = lang[:, None].expand(B, T * self.cameras, self.dim).reshape(-1, self.dim)  # (B*T*V, D)
             cond = cond if keep is None else cond[keep]  # (n, D)
-            src = frames if self.spatial_source == "both" else fmap  # both: the pixel query reads the frame
-            parts = [scatter(self.spatial(src, cond)).reshape(B, T, self.cameras, self.dim) + self.view_emb]  # (B, T, V, D)
+            if spatial_readout is not None:  # the frozen attention's cached readout: only the readout MLP runs
+                ro = spatial_readout.flatten(0, 2).float()  # (B*T*V, Q*5)
+                tok = self.spatial.out(ro if keep is None else ro[keep])  # (n, D)
+            else:
+                tok = self.spatial(frames if self.spatial_source == "both" else fmap, cond)  # both: the pixel query reads the frame
+            parts = [scatter(tok).reshape(B, T, self.cameras, self.dim) + self.view_emb]  # (B, T, V, D)
             if self.spatial_stage_query is not None:  # and the stage-map query the conv features
                 parts.append(scatter(self.spatial_stage_query(fmap, cond)).reshape(B, T, self.cameras, self.dim) + self.view_emb)
-        v, fmap = scatter(v), (images.flatten(0, 2) if self.spatial_source == "pixels" else scatter(fmap))
-        v = v.reshape(B, T, self.cameras, self.dim) + self.view_emb  # (B, T, V, D)
+        if self.spatial_source == "pixels":
+            fmap = None if images is None else images.flatten(0, 2)
+        else:
+            fmap = scatter(fmap)
+        v = scatter(v).reshape(B, T, self.cameras, self.dim) + self.view_emb  # (B, T, V, D)
         p = self.proprio(proprio.float())[:, :, None]  # (B, T, 1, D)
         tokens = torch.cat([v, *parts, p, l], dim=2)  # (B, T, N, D)
         x = self.fuse(tokens.flatten(2))  # (B, T, D)
-        return EncoderOutput(x=x, tokens=tokens, spatial_map=fmap.reshape(B, T, self.cameras, *fmap.shape[1:]))
+        spatial_map = None if fmap is None else fmap.reshape(B, T, self.cameras, *fmap.shape[1:])
+        return EncoderOutput(x=x, tokens=tokens, spatial_map=spatial_map)
 
 
 def init_palette_from_store(encoder: ObservationEncoder, store, cameras, image_size: int, episodes, frames_per_episode: int = 4,

@@ -230,7 +230,7 @@ class HiMemWAM(nn.Module):
     # ---- batch -> targets ----------------------------------------------------------------------------------------
     def _targets(self, batch: dict) -> dict[str, Any]:
         K = self.chunk
-        if C.OBS_IMAGES not in batch and C.OBS_FEATURES not in batch:
+        if C.OBS_IMAGES not in batch and C.OBS_FEATURES not in batch and C.OBS_CONV_STEM not in batch:
             _require(batch, C.OBS_IMAGES, "camera frames")
         L = batch[C.IN_EPISODE_MASK].shape[1]
         if L < K:
@@ -260,7 +260,8 @@ class HiMemWAM(nn.Module):
             sub |= {"ttg": ttg_t[..., None, None], "ttg_mask": ttg_m[..., None]}  # (B, W, 1, 1), (B, W, 1): a head's shapes
         return sub | vars(lat) | {
             "W": W,
-            "obs": {k: batch[k][:, :W] for k in (C.OBS_IMAGES, C.OBS_PROPRIO, C.OBS_FEATURES, C.OBS_FEATURE_TOKENS, C.OBS_CONV_STEM)
+            "obs": {k: batch[k][:, :W] for k in (C.OBS_IMAGES, C.OBS_PROPRIO, C.OBS_FEATURES, C.OBS_FEATURE_TOKENS, C.OBS_CONV_STEM,
+                                                 C.OBS_SPATIAL_READOUT)
                     if k in batch}
             | {C.OBS_INSTRUCTION: batch[C.OBS_INSTRUCTION]},
             "step": step,
@@ -299,14 +300,24 @@ class HiMemWAM(nn.Module):
                                 f"{frozen}: the stem must be the output of exactly the frozen stages (rebuild the cache, or set "
                                 "finetune.cache_features=false)")
         kw = {} if stem is None else {"stem": stem}  # (an encoder without a ConvEncoder never gets one)
+        if C.OBS_SPATIAL_READOUT in obs:  # the frozen pixel query's cached readout (artifacts.caches.ReadoutSource)
+            if not self.cfg.policy.ground_freeze:
+                raise DataError("batch carries a cached pixel-query readout but policy.ground_freeze=false: the pixel query's "
+                                "attention trains, so its readout changes at every step; set finetune.cache_features=false "
+                                "or policy.ground_freeze=true")
+            kw["spatial_readout"] = obs[C.OBS_SPATIAL_READOUT]
+        images = obs.get(C.OBS_IMAGES)  # None: every part that reads frames is cached (stem and readout)
+        if images is None and self.spatial_read is not None:
+            raise DataError("memory.spatial_read reads the frames, which this batch does not carry: build the dataset with "
+                            "load_images=True (stage3 keeps them when memory.spatial_read > 0)")
         if want_tokens or self.spatial_read is not None:
-            enc = self.encoder.encode(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask, **kw)
+            enc = self.encoder.encode(images, obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask, **kw)
             if want_tokens:
                 obs[C.OBS_TOKENS] = enc.tokens  # (B, T, N, D)
             if self.spatial_read is not None:
                 obs[C.OBS_SPATIAL_MAP] = enc.spatial_map  # (B, T, V, C, h, w)
             return enc.x
-        return self.encoder(obs[C.OBS_IMAGES], obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask, **kw)  # (B, T, D)
+        return self.encoder(images, obs[C.OBS_PROPRIO], list(obs[C.OBS_INSTRUCTION]), mask=mask, **kw)  # (B, T, D)
 
     # ---- parallel training pass ---------------------------------------------------------------------------------
     def run_parallel(self, batch: dict, teacher: bool | None = None,
@@ -345,8 +356,9 @@ class HiMemWAM(nn.Module):
                 if converged:
                     break
         out = None
-        for _ in range(self.mcfg.grad_unroll):
-            out = self._pass(x, tg["obs"], gamma, written, init=init, steps=tg["timestep"])
+        for k in range(self.mcfg.grad_unroll):  # only the last pass's actions enter the loss: the others skip the decoder
+            last = k == self.mcfg.grad_unroll - 1
+            out = self._pass(x, tg["obs"], gamma, written, actions=last, init=init, steps=tg["timestep"])
             out.written = out.written & tg["step"]
             gamma, written = out.gamma, out.written
         if init is not None:  # the flags and tokens of the last pass build the bank the next window starts from

@@ -10,6 +10,9 @@ Run layout (one experiment root RUN)::
     RUN/cache/stem/      the frozen conv stages' output per frame (finetune.freeze_conv_stages; himem.artifacts.caches), shared
                          by the variants and resumed runs; safe to delete between runs
 
+With the pixel query frozen (policy.ground_freeze) its readout of every frame is cached too (in RAM); with both caches
+the training batches carry no frames (``needs_frames``).
+
 RUN/latents and RUN/skills are opened through ``himem.artifacts`` (each checked fresh against the store).
 
 Training items are windows of ``data.window`` decision steps plus K - 1 steps of action/latent targets
@@ -33,7 +36,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from himem import constants as C
-from himem.artifacts.caches import FeatureSource, StemSource
+from himem.artifacts.caches import FeatureSource, ReadoutSource, StemSource
 from himem.artifacts.common import require_store, split_episodes
 from himem.artifacts.latents import open_latents
 from himem.artifacts.skills import open_skills
@@ -85,6 +88,23 @@ def use_stem_cache(cfg: HiMemConfig) -> bool:
     if pol.spatial_queries and pol.spatial_source != "pixels":
         return range(len(pol.image_widths))[pol.spatial_stage] >= n
     return True
+
+
+def use_readout_cache(cfg: HiMemConfig) -> bool:
+    """Cache the pixel query's readout (``artifacts.caches.ReadoutSource``) when its attention and the text encoder are
+    frozen (policy.ground_freeze), the frames are not augmented, and the whole encoder is not cached anyway."""
+    pol = cfg.policy
+    return (cfg.finetune.cache_features and not cfg.finetune.freeze_encoder and pol.ground_freeze
+            and pol.spatial_queries > 0 and pol.spatial_source == "pixels" and Augment.from_config(cfg.data) is None)
+
+
+def needs_frames(cfg: HiMemConfig) -> bool:
+    """Whether a Stage III batch must carry the frames: False when the caches replace every read of them (the conv stem
+    and the pixel-query readout, a planner that reads no raw images, no memory.spatial_read over the pixels)."""
+    if use_feature_cache(cfg):
+        return False
+    cached = use_stem_cache(cfg) and (cfg.policy.spatial_queries == 0 or use_readout_cache(cfg))
+    return not (cached and cfg.policy.planner == "small" and cfg.memory.spatial_read == 0)
 
 
 def window_length(cfg: HiMemConfig, store: EpisodeStore, episodes) -> int:
@@ -186,7 +206,7 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
                         f"first (or set finetune.{off}, or finetune.init_from_stage2=true)")
     else:  # no Stage II to take the encoder's palette from (a resumed checkpoint overwrites it)
         init_palette_from_store(model.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, seed=cfg.seed)
-    if point is not None and (use_feature_cache(cfg) or use_stem_cache(cfg)):
+    if point is not None and (use_feature_cache(cfg) or use_stem_cache(cfg) or use_readout_cache(cfg)):
         # cache with the (frozen) encoder weights of the run being resumed (another shape: a named error)
         st = {k: v for k, v in load_safetensors(point.path / "model.safetensors").items() if k.startswith("encoder.")}
         check_state({k: v for k, v in model.state_dict().items() if k.startswith("encoder.")}, st, point, to_dict(cfg), out.name)
@@ -202,6 +222,14 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
                           train_eps, progress=progress, frames_of=ds.frames,
                           cache_dir=Path(cache_dir or run / "cache") / "stem", order_seed=str(out))
         ds.sources.update(stem.sources())
+    full["_stage3"]["readout_cache"] = use_readout_cache(cfg)
+    if use_readout_cache(cfg):  # the frozen pixel query's attention runs once per frame, not per step
+        readout = ReadoutSource(model.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, progress=progress,
+                                frames_of=ds.frames)
+        ds.sources.update(readout.sources())
+    full["_stage3"]["frames_in_batches"] = needs_frames(cfg)
+    if ds.load_images and not needs_frames(cfg):  # every read of the frames is cached: batches carry none
+        ds.drop_images()
     full["_stage3"]["window_length"] = ds.L
     trainer = Trainer(model, ds, cfg.train3, out, full, norm_stats=stats, seed=cfg.seed, progress=progress,
                       collate_fn=trim_collate(cfg.data.chunk), desc="stage3" if cfg.memory.enabled else "stage3_no_memory",
