@@ -123,3 +123,25 @@ def test_linear_probe_r2():
     y = z @ rng.normal(size=(4, 2))
     assert stage1.linear_probe_r2(z[:150], y[:150], z[150:], y[150:]) > 0.99
     assert stage1.linear_probe_r2(z[:150], rng.normal(size=(150, 2)), z[150:], rng.normal(size=(50, 2))) < 0.2
+
+
+def test_evaluation_fits_its_baselines_on_a_capped_evenly_spaced_share_of_the_training_transitions(setup):
+    """stage1.evaluate fits the mean flow and the probe on at most max_train training transitions (the whole set when
+    it is smaller); the held-out metrics still cover every validation transition."""
+    from himem.artifacts.flow import check_flow
+    from himem.data.normalize import load_or_compute_stats
+
+    store, cfg, run = setup
+    compute_cache(store, run / "flow", cfg.flow, progress=False)
+    stage1.train(cfg, run, progress=False)
+    flow = check_flow(cfg, run, store)
+    stats = load_or_compute_stats(store)
+    eps = store.episode_indices()
+    ds = stage1._dataset(store, cfg.data.cameras, cfg.data.image_size, stats, eps[:4], flow)
+    val = stage1._dataset(store, cfg.data.cameras, cfg.data.image_size, stats, eps[4:], flow)
+    model = load_tokenizer(run / "stage1")[0]
+    whole = stage1.evaluate(model, ds, val)
+    capped = stage1.evaluate(model, ds, val, max_train=7)
+    assert whole["fit_transitions"] == len(ds) == 36 and capped["fit_transitions"] == 7
+    assert capped["val_transitions"] == whole["val_transitions"] == 9
+    assert capped["flow_l1"] == whole["flow_l1"] and capped["flow_l1_mean"] != whole["flow_l1_mean"]

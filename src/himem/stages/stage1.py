@@ -131,14 +131,26 @@ def linear_probe_r2(z_tr: np.ndarray, y_tr: np.ndarray, z_te: np.ndarray, y_te: 
     return float(1.0 - ss_res / max(ss_tot, 1e-12))
 
 
-def evaluate(model: LatentActionTokenizer, train_ds, val_ds, batch_size: int = 64) -> dict[str, float]:
-    """Held-out flow L1 of D_flow(mu, o_t) vs a zero-flow and a (training) mean-flow predictor; probe R^2."""
-    tr, te = collect(model, train_ds, batch_size), collect(model, val_ds, batch_size)
+EVAL_TRAIN_TRANSITIONS = 8192  # training transitions (evenly spaced) that fit the mean-flow baseline and the probe
+
+
+def evaluate(model: LatentActionTokenizer, train_ds, val_ds, batch_size: int = 64,
+             max_train: int = EVAL_TRAIN_TRANSITIONS) -> dict[str, float]:
+    """Held-out flow L1 of D_flow(mu, o_t) vs a zero-flow and a (training) mean-flow predictor; probe R^2.
+
+    The mean flow and the linear probe are fitted on at most ``max_train`` training transitions, evenly spaced over
+    the training set: the quickstart's full set (~41k) made this pass longer than Stage I's training itself."""
+    from torch.utils.data import Subset
+
+    n = len(train_ds)
+    fit = train_ds if n <= max_train else Subset(train_ds, np.linspace(0, n - 1, max_train).round().astype(int).tolist())
+    tr, te = collect(model, fit, batch_size), collect(model, val_ds, batch_size)
     if len(te["mu"]) == 0:
         raise DataError("evaluate: the validation set has no transitions; use more episodes or a larger data.val_fraction")
     mean_flow = tr["flow"].mean(0, keepdims=True)  # (1, V, 2, d, d)
     res = {
         "val_transitions": len(te["mu"]),
+        "fit_transitions": len(tr["mu"]),
         "flow_l1": float(np.abs(te["flow_hat"] - te["flow"]).mean()),
         "flow_l1_zero": float(np.abs(te["flow"]).mean()),
         "flow_l1_mean": float(np.abs(te["flow"] - mean_flow).mean()),
