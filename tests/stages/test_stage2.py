@@ -225,3 +225,43 @@ def test_policy_pretraining_sees_augmented_frames(setup, monkeypatch):
         assert a.shape == p.shape and not torch.equal(a, p)
         # a shift copies pixels: every augmented value is one of the plain batch's values
         assert bool(torch.isin(a.unique(), p.unique()).all())
+
+
+def test_pretraining_reads_the_frozen_pixel_querys_readout_from_a_cache(setup):
+    """With policy.ground_freeze the pixel query's attention keeps the warmup's weights, so pretraining computes its
+    readout once per frame (artifacts.caches.ReadoutSource): the loss and gradients on a cached batch are those of the
+    live encoder, and the readout MLP still trains."""
+    from torch.utils.data import default_collate
+
+    from himem.artifacts.caches import ReadoutSource
+    from himem.data.normalize import load_or_compute_stats
+    from himem.stages import stage2
+
+    cfg, run, store = setup
+    cfg = apply_overrides(cfg, ["policy.spatial_source=pixels", "policy.spatial_queries=2", "policy.spatial_palette=4",
+                                "policy.ground_steps=2", "policy.ground_freeze=true", "subgoal.gripper_dims=1"])
+    assert stage2.use_readout_cache(cfg) and not stage2.use_readout_cache(apply_overrides(cfg, ["finetune.cache_features=false"]))
+    ck = stage2.train(cfg, run, progress=False)
+    _, full, _ = load_checkpoint(ck)
+    assert full["_stage2"]["readout_cache"] is True
+    ds = stage2.policy_dataset(cfg, store, load_or_compute_stats(store), store.episode_indices(), LatentSource(run / "latents"),
+                               SkillLabelSource(run / "skills"))
+    torch.manual_seed(0)
+    pol = LatentPolicy(cfg, proprio_dim=4)
+    ro = ReadoutSource(pol.encoder, store, cfg.data.cameras, cfg.data.image_size, store.episode_indices())
+    items = [ds[0], ds[7]]
+    batch = default_collate(items)
+    ds.sources.update(ro.sources())
+    cached = default_collate([ds[0], ds[7]])
+    assert C.OBS_SPATIAL_READOUT in cached and C.OBS_SPATIAL_READOUT not in batch
+    params = [p for p in pol.parameters() if p.requires_grad]
+    loss, _ = pol(batch)
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    loss_c, _ = pol(cached)
+    grads_c = torch.autograd.grad(loss_c, params, allow_unused=True)
+    torch.testing.assert_close(loss_c, loss)
+    for a, b in zip(grads_c, grads, strict=True):
+        if a is not None or b is not None:
+            torch.testing.assert_close(a, b)
+    out_w = pol.encoder.spatial.out[0].weight
+    assert grads_c[next(i for i, p in enumerate(params) if p is out_w)].abs().sum() > 0

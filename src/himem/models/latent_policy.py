@@ -62,7 +62,14 @@ class LatentPolicy(nn.Module):
         inside = batch[C.IN_EPISODE_MASK].bool()  # (B, L)
         instr = list(batch[C.OBS_INSTRUCTION])
         # padded steps skip the conv encoder (their outputs are masked out of every loss)
-        x, tokens = self.encoder(images[:, :W], proprio[:, :W], instr, return_tokens=True, mask=inside[:, :W])  # (B, W, D), (B, W, N, D)
+        readout = batch.get(C.OBS_SPATIAL_READOUT)  # the frozen pixel query's cached readout (stage2.pretrain), if any
+        if readout is not None:
+            if not self.pcfg.ground_freeze:
+                raise DataError("LatentPolicy: the batch carries a cached pixel-query readout but policy.ground_freeze=false "
+                                "(the pixel query's attention trains); build the dataset without it")
+            readout = readout[:, :W]  # (B, W, V, Q*5)
+        x, tokens = self.encoder(images[:, :W], proprio[:, :W], instr, return_tokens=True, mask=inside[:, :W],
+                                 spatial_readout=readout)  # (B, W, D), (B, W, N, D)
         c_m = torch.zeros_like(x)  # memory disabled in Stage II: c^m = 0, x~ = x
         obs = {C.OBS_TOKENS: tokens, C.OBS_IMAGES: images[:, :W], C.OBS_PROPRIO: proprio[:, :W], C.OBS_INSTRUCTION: instr}
         plan = self.planner(x, c_m, obs)  # z_h (B, W, D_h), b_logit (B, W)

@@ -26,12 +26,13 @@ import torch
 from torch import Tensor
 
 from himem import constants as C
+from himem.artifacts.caches import ReadoutSource
 from himem.artifacts.common import file_hash, require_store, split_episodes
 from himem.artifacts.flow import check_flow
 from himem.artifacts.latents import open_latents
 from himem.artifacts.skills import SkillLabelSource, open_skills, skills_current, write_skills
 from himem.config import to_dict
-from himem.data.augment import training_transform
+from himem.data.augment import Augment, training_transform
 from himem.data.discovery import DiscoveryDataset, latent_stats, pad_latents
 from himem.data.normalize import load_or_compute_stats
 from himem.data.sampler import WindowDataset
@@ -71,6 +72,14 @@ def unfold_episodes(model: S.SkillDiscovery, latents, episodes: list[int], batch
 # ---- (c) latent policy ---------------------------------------------------------------------------------
 def policy_window(cfg) -> int:
     return cfg.policy.window or (cfg.data.chunk + 7)
+
+
+def use_readout_cache(cfg) -> bool:
+    """Cache the pixel query's readout for pretraining (``artifacts.caches.ReadoutSource``): its attention and the text
+    encoder are frozen after the grounding warmup (policy.ground_freeze), and the frames are not augmented."""
+    p = cfg.policy
+    return (p.ground_freeze and p.ground_steps > 0 and p.spatial_queries > 0 and p.spatial_source == "pixels"
+            and cfg.finetune.cache_features and Augment.from_config(cfg.data) is None)
 
 
 def policy_dataset(cfg, store: EpisodeStore, stats: dict, episodes: list[int], latents, labels: SkillLabelSource):
@@ -170,6 +179,11 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
         gm = ground(cfg, run, policy.encoder, store, train_eps, val_eps, resume=resume, progress=progress, allow_changes=allow_changes)
         full["_stage2"]["grounding"] = gm
         print("stage2/ground: " + ", ".join(f"{k} {v:.3g}" for k, v in gm.items()), flush=True)
+    full["_stage2"]["readout_cache"] = use_readout_cache(cfg)
+    if use_readout_cache(cfg):  # the pixel query's attention stays as the warmup left it: its readout runs once per frame
+        readout = ReadoutSource(policy.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, progress=progress,
+                                frames_of=pds.frames)
+        pds.sources.update(readout.sources())
     pt = Trainer(policy, pds, cfg.train2, run / "stage2", full, norm_stats=stats, seed=cfg.seed, progress=progress, desc="stage2/policy",
                  inputs=inputs, resume_rules=POLICY_RESUME_RULES, batch_transform=training_transform(cfg))
     return pt.fit(resume=point or False, stop_at=stop_at)
