@@ -56,10 +56,14 @@ QUICKSTART_OVERRIDES_BEFORE_THE_PRESET = [
 ]
 
 
+# What the quickstart preset has changed since: the 15-minute Stage III budget (docs/stage3.md, twenty-fifth session)
+QUICKSTART_CHANGES_SINCE = ["train3.steps=1500", "train3.lr=1e-3", "memory.fixed_point_iters=2"]
+
+
 def test_the_quickstart_preset_is_the_cpu_preset_with_the_quickstarts_former_overrides():
     import json
 
-    before = to_dict(apply_overrides(get_preset("cpu"), QUICKSTART_OVERRIDES_BEFORE_THE_PRESET))
+    before = to_dict(apply_overrides(get_preset("cpu"), QUICKSTART_OVERRIDES_BEFORE_THE_PRESET + QUICKSTART_CHANGES_SINCE))
     now = to_dict(get_preset("quickstart"))
     assert (before.pop("preset"), now.pop("preset")) == ("cpu", "quickstart")
     # JSON text, so an int that became a float (300 -> 300.0) or a list that became a tuple is a difference too
@@ -72,7 +76,7 @@ def test_budget_scale_multiplies_every_step_count_and_nothing_else():
 
     cfg = get_preset("quickstart")
     base = budget_steps(cfg)
-    assert set(base) == set(BUDGET_STEPS) and base["train3.steps"] == 2400 and all(n > 0 for n in base.values())
+    assert set(base) == set(BUDGET_STEPS) and base["train3.steps"] == 1500 and all(n > 0 for n in base.values())
     assert scaled_budget(cfg, 1.0) == []
     scaled = apply_overrides(cfg, scaled_budget(cfg, 2.5))
     assert budget_steps(scaled) == {k: round(n * 2.5) for k, n in base.items()}

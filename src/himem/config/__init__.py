@@ -149,13 +149,14 @@ def _cpu() -> HiMemConfig:
 
 def _quickstart() -> HiMemConfig:
     """``himem quickstart``'s experiment: the cpu preset on 32 px frames, Stage III on whole episodes, and a step budget
-    that fits the whole quickstart in about 30 min on 2 CPU cores: short Stage I and II, and most of the time in
-    Stage III, where the memory tasks are learned (how each number was chosen: docs/stage3.md "Where the cpu and
+    that fits the whole quickstart in about 15 min on 2 CPU cores: short Stage I and II, and most of the time in
+    Stage III, where the memory tasks are learned. Stage III takes 1500 steps at twice the cpu preset's learning rate,
+    with 2 fixed-point passes after the warmup (how each number was chosen: docs/stage3.md "Where the cpu and
     quickstart settings come from").
 
-    Throughput on 2 cores (denormals flushed, 200 noisy demonstrations per task): Stage I ~17 it/s (B=32), Stage II
-    pretraining ~6 it/s (B=32), Stage III ~3.3 it/s teacher-forced and ~2.4 it/s after the warmup (himem; no_memory
-    ~3.7 it/s), B=8 whole episodes in length-grouped, trimmed batches.
+    Throughput on 2 cores of an Intel Xeon (denormals flushed, 200 noisy demonstrations per task, observe_and_pick_up
+    600): Stage I ~11 it/s (B=32), Stage II pretraining ~5 it/s (B=32), Stage III ~5 it/s teacher-forced and ~3.8 it/s
+    after the warmup (himem, one thread beside no_memory), B=8 whole episodes in length-grouped, trimmed batches.
     """
     cpu = _cpu()
     r = dataclasses.replace
@@ -168,8 +169,8 @@ def _quickstart() -> HiMemConfig:
         train1=r(cpu.train1, steps=300, batch_size=32),
         skills=r(cpu.skills, steps=300),
         train2=r(cpu.train2, steps=600, batch_size=32),
-        train3=r(cpu.train3, steps=2400, batch_size=8),
-        memory=r(cpu.memory, teacher_warmup_steps=300),
+        train3=r(cpu.train3, steps=1500, batch_size=8, lr=1e-3),
+        memory=r(cpu.memory, teacher_warmup_steps=300, fixed_point_iters=2),
     )
 
 
