@@ -216,15 +216,17 @@ class ReadoutSource:
 
     With policy.ground_freeze the text encoder and the pixel query's attention keep the grounding warmup's weights,
     so what the attention reads is a fixed function of the frame and the instruction; only the readout MLP after it
-    trains. Stage III computes it once per frame here instead of at every step, as ``StemSource`` does for the frozen
-    conv stages; with both caches a training batch needs no frames. Frames go through the sampler's own
+    trains. Stage III (and Stage II's pretraining, after the warmup) computes it once per frame here instead of at every
+    step, as ``StemSource`` does for the frozen conv stages; with both caches a Stage III batch needs no frames. Frames go through the sampler's own
     ``frames_to_tensor``, so the rows are what the live encoder computes on a batch (tested). A pass costs about one
     training epoch's pixel-query forward, and is redone by each process (it is not kept on disk).
     """
 
     def __init__(self, encoder, store: EpisodeStore, cameras, image_size: int, episodes, batch_steps: int = 64,
-                 progress: bool = False, frames_of: Callable[[int], np.ndarray] | None = None):
-        """``frames_of(i) -> (T, V, H, W, 3)`` uint8 supplies an episode's frames (by default read from ``store``)."""
+                 progress: bool = False, frames_of: Callable[[int], np.ndarray] | None = None,
+                 desc: str = "stage3/pixel query"):
+        """``frames_of(i) -> (T, V, H, W, 3)`` uint8 supplies an episode's frames (by default read from ``store``);
+        ``desc`` names the progress bar."""
         import torch
 
         if frames_of is None:
@@ -239,7 +241,7 @@ class ReadoutSource:
         text.eval()
         with torch.no_grad():
             conds: dict[str, torch.Tensor] = {}
-            for i in _episode_bar([int(i) for i in episodes], "stage3/pixel query", progress):
+            for i in _episode_bar([int(i) for i in episodes], desc, progress):
                 instruction = store.info(i).instruction
                 if instruction not in conds:
                     conds[instruction] = text([instruction])  # (1, D)

@@ -29,8 +29,11 @@ class FinetuneConfig:
     # ---- initialisation, freezing, caching ---------------------------------------------------------------------
     init_from_stage2: bool = True  # initialise encoder/planner/executor from RUN/stage2 when it exists
     freeze_encoder: bool = False  # keep the (Stage II) encoder E_theta frozen in Stage III; the paper fine-tunes it
-    cache_features: bool = True  # with freeze_encoder and the small planner: encode every frame once before training
-    #                              and train on the cached x_t (and tokens), without loading images (10-50x cheaper steps)
+    cache_features: bool = True  # run what is frozen once per frame before training instead of at every step: with
+    #                              freeze_encoder and the small planner the whole x_t (and tokens), without loading images
+    #                              (10-50x cheaper steps); else the frozen conv stages (freeze_conv_stages) and, with
+    #                              policy.ground_freeze, the pixel query's attention readout (also in Stage II's
+    #                              pretraining). The passes give the numbers the live encoder gives. false = all live
     freeze_conv_stages: int = 0  # Stage III keeps the first this many stride-2 stages of the encoder's ConvEncoder at their
     #                              Stage II weights (no gradient, so no backward through them); the later stages, the
     #                              projection and the rest of E_theta still fine-tune. 0 = fine-tune all (the paper)

@@ -127,7 +127,7 @@ class PixelQuery(nn.Module):
     def readout(self, images: Tensor, cond: Tensor) -> Tensor:
         """What the attention reads, before the trainable readout MLP ``out``: (N, Q*5), per query its soft-argmax (x, y)
         then its attended RGB. ``forward`` is ``out(readout(...))``; with the attention frozen (policy.ground_freeze) this
-        part is fixed per frame and instruction, so Stage III computes it once (``artifacts.caches.ReadoutSource``)."""
+        part is fixed per frame and instruction, so Stages II and III compute it once (``artifacts.caches.ReadoutSource``)."""
         return self.forward(images, cond, readout_only=True)
 
     def forward(self, images: Tensor, cond: Tensor, return_attention: bool = False, return_colour: bool = False,

@@ -139,7 +139,7 @@ def evaluate(model: LatentActionTokenizer, train_ds, val_ds, batch_size: int = 6
     """Held-out flow L1 of D_flow(mu, o_t) vs a zero-flow and a (training) mean-flow predictor; probe R^2.
 
     The mean flow and the linear probe are fitted on at most ``max_train`` training transitions, evenly spaced over
-    the training set: the quickstart's full set (~41k) made this pass longer than Stage I's training itself."""
+    the training set: a pass over all of the quickstart's ~41k costs more than Stage I's training."""
     from torch.utils.data import Subset
 
     n = len(train_ds)

@@ -182,7 +182,7 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     full["_stage2"]["readout_cache"] = use_readout_cache(cfg)
     if use_readout_cache(cfg):  # the pixel query's attention stays as the warmup left it: its readout runs once per frame
         readout = ReadoutSource(policy.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, progress=progress,
-                                frames_of=pds.frames)
+                                frames_of=pds.frames, desc="stage2/pixel query")
         pds.sources.update(readout.sources())
     pt = Trainer(policy, pds, cfg.train2, run / "stage2", full, norm_stats=stats, seed=cfg.seed, progress=progress, desc="stage2/policy",
                  inputs=inputs, resume_rules=POLICY_RESUME_RULES, batch_transform=training_transform(cfg))
