@@ -8,31 +8,14 @@ import importlib.util
 import json
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from himem.config import apply_overrides, get_preset
 from himem.data.synthetic import make_synthetic_store
 from himem.stages import stage2
-from himem.train.checkpoint import save_safetensors
+from himem.testing.latents import write_fake_latents
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _fake_latents(run: Path, store, d_l: int) -> None:
-    """RUN/latents as Stage I writes them: z (T-1, D_l) per episode, two regimes each, and the manifest."""
-    rng = np.random.default_rng(0)
-    root = run / "latents"
-    root.mkdir(parents=True)
-    eps = store.episode_indices()
-    for i in eps:
-        T = store.info(i).length
-        a, b = rng.normal(size=d_l), rng.normal(size=d_l)
-        z = np.stack([a if t < T // 2 else b for t in range(T - 1)]) + 0.05 * rng.normal(size=(T - 1, d_l))
-        save_safetensors(root / f"{i:06d}.safetensors", {"z": torch.from_numpy(z.astype(np.float32))})
-    (root / "manifest.json").write_text(json.dumps({
-        "format": "himem-latents", "version": 1, "store_fingerprint": store.fingerprint(), "latent_dim": d_l,
-        "episodes": eps, "tokenizer_hash": "x", "lengths": {str(i): store.info(i).length - 1 for i in eps}}))
 
 
 def _load():
@@ -47,7 +30,7 @@ def test_step_times_and_module_shares_on_a_tiny_run(tmp_path):
     q = tmp_path / "q"
     store = make_synthetic_store(q / "data", episodes=4, T=14, size=32)
     cfg = apply_overrides(get_preset("tiny"), [f"data.store={store.root}", "skills.motion_loss=false", "train2.threads=1"])
-    _fake_latents(q / "run", store, cfg.tokenizer.latent_dim)
+    write_fake_latents(q / "run", store, cfg.tokenizer.latent_dim)
     stage2.train(cfg, q / "run", progress=False)
     before = sorted(str(p.relative_to(q)) for p in q.rglob("*"))
     out = tmp_path / "step.json"

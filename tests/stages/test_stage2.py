@@ -15,25 +15,14 @@ from himem.config import apply_overrides, get_preset
 from himem.data.synthetic import make_synthetic_store
 from himem.errors import StaleCacheError
 from himem.models.latent_policy import LatentPolicy
-from himem.train.checkpoint import latest_checkpoint, load_checkpoint, save_safetensors
+from himem.testing.latents import write_fake_latents
+from himem.train.checkpoint import latest_checkpoint, load_checkpoint
 
 torch.set_num_threads(1)
 
 
 def _fake_latents(run, store, d_l: int, seed: int = 0):
-    """RUN/latents as Stage I writes them: z (T-1, D_l) per episode + manifest (two regimes per episode)."""
-    rng = np.random.default_rng(seed)
-    root = run / "latents"
-    root.mkdir(parents=True)
-    eps = store.episode_indices()
-    for i in eps:
-        T = store.info(i).length
-        a, b = rng.normal(size=d_l), rng.normal(size=d_l)
-        z = np.stack([a if t < T // 2 else b for t in range(T - 1)]) + 0.05 * rng.normal(size=(T - 1, d_l))
-        save_safetensors(root / f"{i:06d}.safetensors", {"z": torch.from_numpy(z.astype(np.float32))})
-    (root / "manifest.json").write_text(json.dumps({"format": "himem-latents", "version": 1, "store_fingerprint": store.fingerprint(),
-                                                    "latent_dim": d_l, "episodes": eps, "tokenizer_hash": "x",
-                                                    "lengths": {str(i): store.info(i).length - 1 for i in eps}}))
+    write_fake_latents(run, store, d_l, seed)
 
 
 @pytest.fixture()

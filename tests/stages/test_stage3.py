@@ -44,6 +44,16 @@ def setup(tmp_path, enabled=True, window=8):
     return cfg, sources
 
 
+def _stage2_from(model, run):
+    """RUN/stage2 as Stage II leaves it, holding ``model``'s encoder, planner and executor: their state dict."""
+    from himem.train.checkpoint import save_safetensors
+
+    s2 = {k: v for k, v in model.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
+    save_safetensors(run / "stage2" / "model.safetensors", s2)
+    (run / "stage2" / "config.json").write_text("{}")
+    return s2
+
+
 @pytest.mark.parametrize("enabled", [True, False])
 def test_train_resume_and_load_policy(tmp_path, enabled):
     from himem.policies.himem_policy import HiMemPolicy
@@ -159,7 +169,7 @@ def test_frozen_encoder_feature_cache_matches_the_live_encoder(tmp_path):
 
     from himem.data.normalize import load_or_compute_stats
     from himem.data.store import EpisodeStore
-    from himem.train.checkpoint import load_checkpoint, save_safetensors
+    from himem.train.checkpoint import load_checkpoint
 
     cfg, sources = setup(tmp_path)
     cfg.finetune = dataclasses.replace(cfg.finetune, freeze_encoder=True, cache_features=True)
@@ -184,9 +194,7 @@ def test_frozen_encoder_feature_cache_matches_the_live_encoder(tmp_path):
     run = tmp_path / "run"
     with pytest.raises(DataError, match="freeze_encoder"):
         stage3.train(cfg, run, progress=False, sources=sources, submodules_fn=standin_submodules)
-    s2 = {k: v for k, v in model.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
-    save_safetensors(run / "stage2" / "model.safetensors", s2)
-    (run / "stage2" / "config.json").write_text("{}")
+    s2 = _stage2_from(model, run)
     ck = stage3.train(cfg, run, progress=False, sources=sources, submodules_fn=standin_submodules)
     state, config, _ = load_checkpoint(ck)
     assert config["_stage3"]["feature_cache"] is True
@@ -279,7 +287,7 @@ def test_freeze_conv_stages_keeps_the_first_stages_and_trains_the_rest(tmp_path)
     stage 1, the projection and the heads still train; too many stages is a named config error."""
     from himem.data.store import EpisodeStore
     from himem.errors import ConfigError
-    from himem.train.checkpoint import load_checkpoint, save_safetensors
+    from himem.train.checkpoint import load_checkpoint
 
     cfg, sources = setup(tmp_path)
     cfg.finetune = dataclasses.replace(cfg.finetune, freeze_conv_stages=1)
@@ -292,9 +300,7 @@ def test_freeze_conv_stages_keeps_the_first_stages_and_trains_the_rest(tmp_path)
     run = tmp_path / "run"
     with pytest.raises(DataError, match="freeze_conv_stages=1 keeps Stage II weights"):  # random stages are not kept
         stage3.train(cfg, run, progress=False, sources=sources)
-    s2 = {k: v for k, v in model.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
-    save_safetensors(run / "stage2" / "model.safetensors", s2)
-    (run / "stage2" / "config.json").write_text("{}")
+    s2 = _stage2_from(model, run)
     ck = stage3.train(cfg, run, progress=False, sources=sources)
     state, config, _ = load_checkpoint(ck)
     assert config["finetune"]["freeze_conv_stages"] == 1
@@ -316,7 +322,7 @@ def test_conv_stem_cache_matches_the_live_encoder_and_is_used_by_train(tmp_path)
 
     from himem.data.normalize import load_or_compute_stats
     from himem.data.store import EpisodeStore
-    from himem.train.checkpoint import load_checkpoint, save_safetensors
+    from himem.train.checkpoint import load_checkpoint
 
     cfg, sources = setup(tmp_path)
     cfg.finetune = dataclasses.replace(cfg.finetune, freeze_conv_stages=1)
@@ -350,9 +356,7 @@ def test_conv_stem_cache_matches_the_live_encoder_and_is_used_by_train(tmp_path)
     with pytest.raises(DataError, match="freeze_conv_stages"):
         stage3.build_model(cfg2, store).run_parallel(b_stem, teacher=True)
     run = tmp_path / "run"
-    s2 = {k: v for k, v in model.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
-    save_safetensors(run / "stage2" / "model.safetensors", s2)
-    (run / "stage2" / "config.json").write_text("{}")
+    s2 = _stage2_from(model, run)
     ck = stage3.train(cfg, run, progress=False, stop_at=1, sources=sources)
     ck = stage3.train(cfg, run, resume=True, progress=False, sources=sources)
     state, config, _ = load_checkpoint(ck)
@@ -372,7 +376,7 @@ def test_pixel_query_readout_cache_matches_the_live_encoder_and_trains_without_f
     from himem.artifacts.caches import ReadoutSource
     from himem.data.normalize import load_or_compute_stats
     from himem.data.store import EpisodeStore
-    from himem.train.checkpoint import load_checkpoint, save_safetensors
+    from himem.train.checkpoint import load_checkpoint
 
     cfg, sources = setup(tmp_path)
     cfg.finetune = dataclasses.replace(cfg.finetune, freeze_conv_stages=1)
@@ -416,9 +420,7 @@ def test_pixel_query_readout_cache_matches_the_live_encoder_and_trains_without_f
         stage3.build_model(unfrozen, store).run_parallel(b_cached, teacher=True)
     # stage3.train trains on the caches, without frames, and resumes
     run = tmp_path / "run"
-    s2 = {k: v for k, v in model.state_dict().items() if k.startswith(stage3.STAGE_PREFIXES)}
-    save_safetensors(run / "stage2" / "model.safetensors", s2)
-    (run / "stage2" / "config.json").write_text("{}")
+    s2 = _stage2_from(model, run)
     stage3.train(cfg, run, progress=False, stop_at=1, sources=sources)
     ck = stage3.train(cfg, run, resume=True, progress=False, sources=sources)
     state, config, _ = load_checkpoint(ck)

@@ -9,4 +9,5 @@ Nothing in himem itself imports this package. Importing it loads nothing; each s
     lerobot    writes tiny LeRobot datasets (v3.0 and v2.1 layouts) for the importer's tests
     hdf5       writes tiny robomimic, LIBERO and RMBench (RoboTwin) HDF5 demonstrations for the importer's tests
     configs    a config dict in the layout older himem versions wrote (moved keys at their old places)
+    latents    stand-in Stage I latents (RUN/latents and its manifest) for Stage II's tests
 """
