@@ -21,17 +21,13 @@ from himem.train.checkpoint import latest_checkpoint, load_checkpoint
 torch.set_num_threads(1)
 
 
-def _fake_latents(run, store, d_l: int, seed: int = 0):
-    write_fake_latents(run, store, d_l, seed)
-
-
 @pytest.fixture()
 def setup(tmp_path):
     store = make_synthetic_store(tmp_path / "store", episodes=4, T=14, size=32)
     cfg = get_preset("tiny")
     cfg = apply_overrides(cfg, [f"data.store={store.root}", "skills.motion_loss=false", "train2.threads=1"])
     run = tmp_path / "run"
-    _fake_latents(run, store, cfg.tokenizer.latent_dim)
+    write_fake_latents(run, store, cfg.tokenizer.latent_dim)
     return cfg, run, store
 
 
@@ -238,8 +234,7 @@ def test_pretraining_reads_the_frozen_pixel_querys_readout_from_a_cache(setup):
     torch.manual_seed(0)
     pol = LatentPolicy(cfg, proprio_dim=4)
     ro = ReadoutSource(pol.encoder, store, cfg.data.cameras, cfg.data.image_size, store.episode_indices())
-    items = [ds[0], ds[7]]
-    batch = default_collate(items)
+    batch = default_collate([ds[0], ds[7]])
     ds.sources.update(ro.sources())
     cached = default_collate([ds[0], ds[7]])
     assert C.OBS_SPATIAL_READOUT in cached and C.OBS_SPATIAL_READOUT not in batch

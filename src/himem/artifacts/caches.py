@@ -210,6 +210,17 @@ def _load_stem(path: Path, length: int, shape: tuple) -> np.ndarray | None:
     return row
 
 
+def readout_cacheable(cfg) -> bool:
+    """Whether the pixel query's readout is fixed per frame, so ``ReadoutSource`` may stand in for it: the attention and
+    the text encoder are frozen (policy.ground_freeze, which needs the grounding warmup), the frames are not augmented,
+    and caching is on (finetune.cache_features)."""
+    from himem.data.augment import Augment
+
+    p = cfg.policy
+    return (cfg.finetune.cache_features and p.ground_freeze and p.spatial_queries > 0 and p.spatial_source == "pixels"
+            and Augment.from_config(cfg.data) is None)
+
+
 class ReadoutSource:
     """The frozen pixel query's readout (``PixelQuery.readout``: per query the soft-argmax (x, y) and the attended RGB)
     of every frame under its episode's instruction: a PerStepSource of (T, V, Q*5) float32 rows, in RAM.

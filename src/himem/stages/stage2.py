@@ -26,13 +26,13 @@ import torch
 from torch import Tensor
 
 from himem import constants as C
-from himem.artifacts.caches import ReadoutSource
+from himem.artifacts.caches import ReadoutSource, readout_cacheable
 from himem.artifacts.common import file_hash, require_store, split_episodes
 from himem.artifacts.flow import check_flow
 from himem.artifacts.latents import open_latents
 from himem.artifacts.skills import SkillLabelSource, open_skills, skills_current, write_skills
 from himem.config import to_dict
-from himem.data.augment import Augment, training_transform
+from himem.data.augment import training_transform
 from himem.data.discovery import DiscoveryDataset, latent_stats, pad_latents
 from himem.data.normalize import load_or_compute_stats
 from himem.data.sampler import WindowDataset
@@ -75,11 +75,9 @@ def policy_window(cfg) -> int:
 
 
 def use_readout_cache(cfg) -> bool:
-    """Cache the pixel query's readout for pretraining (``artifacts.caches.ReadoutSource``): its attention and the text
-    encoder are frozen after the grounding warmup (policy.ground_freeze), and the frames are not augmented."""
-    p = cfg.policy
-    return (p.ground_freeze and p.ground_steps > 0 and p.spatial_queries > 0 and p.spatial_source == "pixels"
-            and cfg.finetune.cache_features and Augment.from_config(cfg.data) is None)
+    """Pretraining reads the pixel query's readout from ``artifacts.caches.ReadoutSource`` (computed after the grounding
+    warmup) wherever it is fixed per frame (``readout_cacheable``)."""
+    return readout_cacheable(cfg)
 
 
 def policy_dataset(cfg, store: EpisodeStore, stats: dict, episodes: list[int], latents, labels: SkillLabelSource):

@@ -36,7 +36,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from himem import constants as C
-from himem.artifacts.caches import FeatureSource, ReadoutSource, StemSource
+from himem.artifacts.caches import FeatureSource, ReadoutSource, StemSource, readout_cacheable
 from himem.artifacts.common import require_store, split_episodes
 from himem.artifacts.latents import open_latents
 from himem.artifacts.skills import open_skills
@@ -91,11 +91,9 @@ def use_stem_cache(cfg: HiMemConfig) -> bool:
 
 
 def use_readout_cache(cfg: HiMemConfig) -> bool:
-    """Cache the pixel query's readout (``artifacts.caches.ReadoutSource``) when its attention and the text encoder are
-    frozen (policy.ground_freeze), the frames are not augmented, and the whole encoder is not cached anyway."""
-    pol = cfg.policy
-    return (cfg.finetune.cache_features and not cfg.finetune.freeze_encoder and pol.ground_freeze
-            and pol.spatial_queries > 0 and pol.spatial_source == "pixels" and Augment.from_config(cfg.data) is None)
+    """Cache the pixel query's readout (``artifacts.caches.ReadoutSource``) where it is fixed per frame
+    (``readout_cacheable``) and the whole encoder is not cached anyway (finetune.freeze_encoder)."""
+    return readout_cacheable(cfg) and not cfg.finetune.freeze_encoder
 
 
 def needs_frames(cfg: HiMemConfig) -> bool:
