@@ -37,6 +37,10 @@ def test_ablation_labels_and_configs(tmp_path):
     assert (aug.data.aug_shift, aug.data.aug_brightness, aug.data.aug_hue) == (2, 0.2, 0.0)
     assert aug.finetune == cfg.finetune and aug.memory == cfg.memory
     assert ns_aug.data == aug.data and ns_aug.finetune == ns.finetune
+    # ... and with the frozen sentence encoder for the instruction: only the policy's text encoder changes
+    lm, ns_lm = variant_config(cfg, "minilm"), variant_config(cfg, "no_stage2_minilm")
+    assert lm.policy.text_kind == ns_lm.policy.text_kind == "minilm" and lm.tokenizer == cfg.tokenizer
+    assert lm.finetune == cfg.finetune and ns_lm.finetune == ns.finetune and lm.data == cfg.data
 
 
 def test_oracle_boundaries_are_the_expert_segment_starts(tmp_path):

@@ -25,6 +25,11 @@
   trains its own Stage II (the encoder learns there too) under ``RUN_augmented/``; ``no_stage2_augmented`` is
   ``no_stage2`` with the same augmentation, under ``RUN_no_stage2_augmented/``. Augmented frames cannot use the conv
   stem cache, so their Stage III runs the frozen conv stages at every step.
+- ``minilm``, ``no_stage2_minilm``: the full model and w/o Stage II with the frozen MiniLM sentence encoder for the
+  instruction (``MINILM``: ``policy.text_kind=minilm``, extra ``text``) in place of the hashed n-gram bag, for
+  held-out paraphrases. ``minilm`` trains its own Stage II (the grounding warmup learns the instruction's projection)
+  under ``RUN_minilm/``; ``no_stage2_minilm`` is ``no_stage2`` with the same encoder. Stage I keeps its own text
+  encoder (``tokenizer.text_kind``), so the main run's Stage I and latents are shared.
 - ``minus_<addition>``: the full model with one of our additions to the paper removed (``ADDITIONS``), so that a
   reader can credit the paper and the additions separately. Those that change Stage II train their own, as
   ``paper_literal`` does; the others are Stage III variants of the main run's Stage II.
@@ -63,8 +68,12 @@ PAPER_LITERAL: list[str] = [o for overrides, _ in ADDITIONS.values() for o in ov
 # rotated hue would make the frames contradict them.
 AUGMENT: list[str] = ["data.aug_shift=2", "data.aug_brightness=0.2", "data.aug_contrast=0.2", "data.aug_saturation=0.2"]
 ADDITION_VARIANTS = tuple(f"minus_{a}" for a in ADDITIONS)
-OWN_STAGE2 = ("paper_literal", "augmented", *(f"minus_{a}" for a, (_, stage2) in ADDITIONS.items() if stage2))
-AUGMENTED_VARIANTS = ("augmented", "no_stage2_augmented")
+OWN_STAGE2 = ("paper_literal", "augmented", "minilm", *(f"minus_{a}" for a, (_, stage2) in ADDITIONS.items() if stage2))
+# The frozen sentence encoder for the policy's instruction (the robustness variants for held-out paraphrases).
+MINILM: list[str] = ["policy.text_kind=minilm"]
+# Variants trained from scratch on fixed-interval write labels (w/o Stage II), plain or with a robustness tool.
+NO_STAGE2 = ("no_stage2", "no_stage2_augmented", "no_stage2_minilm")
+ROBUSTNESS_VARIANTS = ("augmented", "no_stage2_augmented", "minilm", "no_stage2_minilm")
 
 
 class _Rows:
@@ -140,6 +149,10 @@ def variant_config(cfg: HiMemConfig, variant: str) -> HiMemConfig:
         return apply_overrides(cfg, AUGMENT)
     if variant == "no_stage2_augmented":
         return apply_overrides(variant_config(cfg, "no_stage2"), AUGMENT)
+    if variant == "minilm":
+        return apply_overrides(cfg, MINILM)
+    if variant == "no_stage2_minilm":
+        return apply_overrides(variant_config(cfg, "no_stage2"), MINILM)
     if variant.startswith("minus_") and variant[len("minus_"):] in ADDITIONS:
         return apply_overrides(cfg, ADDITIONS[variant[len("minus_"):]][0])
     raise ValueError(f"unknown variant {variant!r}")
@@ -176,7 +189,7 @@ def train_variant(cfg: HiMemConfig, run: Path, variant: str, progress: bool = Tr
         return stage3.train(vcfg, vrun, resume=True, progress=progress, cache_dir=run / "cache")
     store = EpisodeStore(cfg.data.store)
     sources = stage3.default_sources(cfg, run, store)  # Z^l of Stage I (+ Stage II labels, replaced below)
-    if variant in ("no_stage2", "no_stage2_augmented"):
+    if variant in NO_STAGE2:
         sources.update(fixed_interval_labels(store, cfg.data.chunk, cfg.skills.skill_dim))
     elif variant == "oracle_boundaries":
         sources.update(expert_segment_labels(store))  # Z^l and the Stage II skill latents stay; only the boundaries change

@@ -18,6 +18,8 @@ METHOD_NAMES = {
     "oracle_boundaries": "expert boundaries (oracle)",
     "augmented": "HiMem-WAM, augmented",
     "no_stage2_augmented": "w/o Stage II, augmented",
+    "minilm": "HiMem-WAM, MiniLM",
+    "no_stage2_minilm": "w/o Stage II, MiniLM",
     "minus_subgoal": "- L_sub",
     "minus_chunk_discount": "- chunk discount",
     "minus_palette": "- palette queries + grounding",

@@ -24,7 +24,7 @@ from himem.data.store import EpisodeStore, atomic_write_text
 from himem.errors import ConfigError
 from himem.eval import evaluate
 from himem.flow.cache import compute_cache
-from himem.quickstart.ablations import ADDITION_VARIANTS, AUGMENTED_VARIANTS, train_variant
+from himem.quickstart.ablations import ADDITION_VARIANTS, ROBUSTNESS_VARIANTS, train_variant
 from himem.quickstart.report import write_report
 from himem.workers import watch_parent
 
@@ -34,7 +34,7 @@ DEFAULT_TASKS = ("observe_and_pick_up", "put_back_block", "press_button", "pick_
 # additions table (--additions) adds ADDITION_VARIANTS; oracle_boundaries (the expert's segments as write labels) and the
 # augmented variants (robustness) are opt-in.
 VARIANTS = ("himem", "no_memory", "no_stage2", "dense_history", "paper_literal")
-ALL_VARIANTS = (*VARIANTS, *ADDITION_VARIANTS, "oracle_boundaries", *AUGMENTED_VARIANTS)
+ALL_VARIANTS = (*VARIANTS, *ADDITION_VARIANTS, "oracle_boundaries", *ROBUSTNESS_VARIANTS)
 DEFAULT_VARIANTS = ("himem", "no_memory")
 # Demonstrations per task as a multiple of QuickstartOptions.episodes. observe_and_pick_up's choice ("the block that
 # matches the one shown on the pedestal") is learned from its layouts, and the grounding warmup overfits the layouts
