@@ -111,6 +111,53 @@ def grid_table(grid: dict, dims: list[str], levels: list[int]) -> str:
     return format_table(rows, cols)
 
 
+def relative_drops(grids: dict[str, dict], tasks, dims, levels) -> dict[str, dict]:
+    """Each dimension's relative drop from clean, LIBERO-Plus's measure: 1 - perturbed / clean on the success averaged
+    over ``tasks`` (the mean success first, then the ratio, so a task near 0% clean does not dominate).
+
+    ``grids`` maps a label to a ``robustness(...)["grid"]``. Returns {label: {"clean": c, dim: {level: {"success": s,
+    "drop": d}}}}; ``drop`` is None where the clean mean is 0. A task, dimension or level a grid lacks is a ConfigError
+    naming it and the grid."""
+    tasks, dims, levels = list(tasks), list(dims), [str(int(lv)) for lv in levels]
+    out: dict[str, dict] = {}
+    for label, grid in grids.items():
+        for t in tasks:
+            if t not in grid:
+                raise ConfigError(f"relative_drops: grid {label!r} has no task {t!r}; it has {sorted(grid)}: pass --tasks "
+                                  f"from those, or run the grid on {t}")
+            for d in dims:
+                missing = [lv for lv in ["0", *levels] if lv not in grid[t].get(d, {})]
+                if missing:
+                    raise ConfigError(f"relative_drops: grid {label!r} lacks {t} / {d} at level(s) {missing}: run "
+                                      f"bench_robustness.py with --dims {d} --levels {','.join(levels)}")
+        clean = sum(float(grid[t]["clean"]["0"]) for t in tasks) / len(tasks)
+        res: dict[str, Any] = {"clean": clean}
+        for d in dims:
+            res[d] = {}
+            for lv in levels:
+                s = sum(float(grid[t][d][lv]) for t in tasks) / len(tasks)
+                res[d][lv] = {"success": s, "drop": (clean - s) / clean if clean > 0 else None}
+        out[label] = res
+    return out
+
+
+def drops_table(drops: dict[str, dict], dims, level: int) -> str:
+    """One row per dimension; per label the success at ``level`` and its relative drop, e.g. ``72 (-20%)``."""
+    lv = str(int(level))
+    rows = []
+    for d in ["clean", *dims]:
+        row = {"dimension": d}
+        for label, res in drops.items():
+            if d == "clean":
+                row[label] = f"{100 * res['clean']:.0f}"
+            else:
+                c = res[d][lv]
+                change = "n/a" if c["drop"] is None else f"{round(-100 * c['drop']) + 0:+d}%"
+                row[label] = f"{100 * c['success']:.0f} ({change})"
+        rows.append(row)
+    return format_table(rows, [("dimension", "dimension")] + [(k, k) for k in drops])
+
+
 def image_change(tasks, dims, levels, seeds, image_size: int = 64) -> dict:
     """How much each level changes the first front-camera frame: mean |perturbed - clean| in 0..255 units
     over ``seeds`` (0 for the language and robot-initial-state dimensions' images is possible: the
