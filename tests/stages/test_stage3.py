@@ -428,3 +428,35 @@ def test_pixel_query_readout_cache_matches_the_live_encoder_and_trains_without_f
     assert ck.name == "step_000002"
     assert torch.equal(state["encoder.spatial.query.weight"], s2["encoder.spatial.query.weight"])
     assert not torch.equal(state["encoder.spatial.out.0.weight"], s2["encoder.spatial.out.0.weight"])
+
+
+def test_without_stage2_the_grounding_warmup_runs_in_stage3_and_its_weights_stay(tmp_path):
+    """w/o Stage II (finetune.init_from_stage2=false) with policy.ground_freeze: the grounding warmup, an encoder warmup
+    that is not the paper's Stage II, runs before Stage III (under RUN/stage3/ground), and Stage III keeps what it
+    learned; without it the frozen attention and text encoder would stay at their random init."""
+    from himem.config import apply_overrides
+    from himem.train.checkpoint import latest_checkpoint, load_checkpoint
+
+    cfg, sources = setup(tmp_path)
+    cfg = apply_overrides(cfg, ["finetune.init_from_stage2=false", "finetune.freeze_encoder=false", "finetune.freeze_conv_stages=0",
+                                "policy.spatial_source=pixels", "policy.spatial_queries=2", "policy.spatial_palette=4",
+                                "policy.ground_steps=3", "policy.ground_lr=0.05", "policy.ground_freeze=true",
+                                "subgoal.gripper_dims=1"])
+    run = tmp_path / "run"
+    ck = stage3.train(cfg, run, progress=False, sources=sources)
+    state, full, _ = load_checkpoint(ck)
+    assert set(full["_stage3"]["grounding"]) >= {"frames", "train/within_3cm"}
+    ground_ck = latest_checkpoint(run / "stage3" / "ground")
+    assert ground_ck is not None and ground_ck.name.endswith("3")
+    warm, _, _ = load_checkpoint(ground_ck)
+    grounded = [k for k in warm if k.startswith(("spatial.query.", "text."))]  # the GroundingModel's names
+    assert grounded
+    torch.manual_seed(0)
+    from himem.data.store import EpisodeStore
+
+    fresh = stage3.build_model(cfg, EpisodeStore(cfg.data.store)).state_dict()
+    for k in grounded:  # Stage III holds the warmup's weights, frozen; they moved from the init
+        torch.testing.assert_close(state[f"encoder.{k}"], warm[k])
+    assert any(not torch.equal(warm[k], fresh[f"encoder.{k}"]) for k in grounded)
+    # a resumed run loads the finished warmup instead of training it again
+    assert stage3.train(cfg, run, resume=True, progress=False, sources=sources) == ck

@@ -204,6 +204,15 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
                         f"first (or set finetune.{off}, or finetune.init_from_stage2=true)")
     else:  # no Stage II to take the encoder's palette from (a resumed checkpoint overwrites it)
         init_palette_from_store(model.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, seed=cfg.seed)
+        if cfg.policy.ground_steps > 0:
+            # The grounding warmup is an encoder warmup of ours, not the paper's Stage II (latent pretraining): without
+            # Stage II it runs here, so that policy.ground_freeze keeps what it learned, not a random attention.
+            from himem.train.grounding import GROUND_DIR, ground
+
+            gm = ground(cfg, run, model.encoder, store, train_eps, val_eps, resume=resume, progress=progress,
+                        allow_changes=allow_changes, out=out / GROUND_DIR, desc=f"{out.name}/ground")
+            full["_stage3"]["grounding"] = gm
+            print(f"{out.name}/ground: " + ", ".join(f"{k} {v:.3g}" for k, v in gm.items()), flush=True)
     if point is not None and (use_feature_cache(cfg) or use_stem_cache(cfg) or use_readout_cache(cfg)):
         # cache with the (frozen) encoder weights of the run being resumed (another shape: a named error)
         st = {k: v for k, v in load_safetensors(point.path / "model.safetensors").items() if k.startswith("encoder.")}

@@ -36,8 +36,11 @@ GROUND_DIR = "ground"  # under RUN/stage2
 
 
 def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps: list[int], val_eps: list[int],
-           resume: bool = False, progress: bool = True, allow_changes: bool = False) -> dict:
+           resume: bool = False, progress: bool = True, allow_changes: bool = False, out: str | os.PathLike | None = None,
+           desc: str = "stage2/ground") -> dict:
     """Train ``encoder.spatial`` and ``encoder.text`` in place (policy.ground_steps steps); returns the metrics.
+
+    Checkpoints go to ``out`` (default RUN/stage2/ground; a Stage III without Stage II passes its own).
 
     ``resume`` refuses a checkpoint trained on other episodes or another config unless ``allow_changes``
     (the caller passes the split it keeps; ``policy.ground_steps`` may grow, as ``train.steps`` may).
@@ -52,7 +55,7 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
     tcfg = dataclasses.replace(cfg.train2, steps=p.ground_steps, batch_size=min(p.ground_batch, len(ds)), lr=p.ground_lr,
                                warmup_steps=min(cfg.train2.warmup_steps, p.ground_steps // 10), group_by_length=0,
                                save_every=min(cfg.train2.save_every, p.ground_steps))
-    out = Path(run) / "stage2" / GROUND_DIR
+    out = Path(run) / "stage2" / GROUND_DIR if out is None else Path(out)
     params = encoder.grounding_parameters()
     for prm in params:  # policy.ground_freeze keeps them fixed after the warmup, not in it
         prm.requires_grad_(True)
@@ -60,7 +63,7 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
         inputs = {"store_fingerprint": store.fingerprint(), "train_episodes": list(train_eps), "val_episodes": list(val_eps)}
         rules = ResumeRules(compare=("data", "policy", "subgoal"), exempt=("policy.ground_steps",))
         trainer = Trainer(model, ds, tcfg, out, {**to_dict(cfg), "_stage2": {"part": "ground", "frames": len(ds)}},
-                          seed=cfg.seed, progress=progress, desc="stage2/ground", inputs=inputs, resume_rules=rules)
+                          seed=cfg.seed, progress=progress, desc=desc, inputs=inputs, resume_rules=rules)
         ck = trainer.fit(resume=resume, allow_changes=allow_changes)
     finally:
         for prm in params:
