@@ -3,9 +3,11 @@
 - ``himem``: the full method (Stage II skills + gated memory).
 - ``no_memory``: ``memory.enabled=false`` (c^m = 0, no bank), everything else equal.
 - ``no_stage2`` (the paper's "w/o Stage II"): no skill discovery and no latent pretraining. Stage III starts from
-  random weights (``finetune.init_from_stage2=false``, the whole encoder trained, nothing frozen), there are no skill targets
+  random weights (``finetune.init_from_stage2=false``, the whole encoder trained but for what ``policy.ground_freeze``
+  keeps after the grounding warmup), there are no skill targets
   (zbar^h = 0, ``alpha_h = 0``), and the memory's write labels are *fixed-interval* boundaries (every K steps)
-  instead of discovered skill boundaries. Trained under ``RUN_no_stage2/``.
+  instead of discovered skill boundaries. The grounding warmup of the pixel query (ours, not the paper's Stage II)
+  runs before its Stage III, as it does in Stage II for the full model. Trained under ``RUN_no_stage2/``.
 - ``dense_history`` (RMBench's observation-history design): memory written at *every* step, so the bank holds
   the last N_max - 1 steps plus a running mean of older ones (the bank's summary slot), instead of
   boundary-gated skill events. Implemented with all-ones write labels (teacher-forced for the whole run, and the

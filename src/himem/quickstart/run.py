@@ -32,7 +32,7 @@ DEFAULT_TASKS = ("observe_and_pick_up", "put_back_block", "press_button", "pick_
 
 # Variants (see himem.quickstart.ablations); all share data, Stage I and step budgets. --full runs VARIANTS; the
 # additions table (--additions) adds ADDITION_VARIANTS; oracle_boundaries (the expert's segments as write labels) and the
-# augmented variants (robustness) are opt-in.
+# robustness variants (augmentation, MiniLM) are opt-in.
 VARIANTS = ("himem", "no_memory", "no_stage2", "dense_history", "paper_literal")
 ALL_VARIANTS = (*VARIANTS, *ADDITION_VARIANTS, "oracle_boundaries", *ROBUSTNESS_VARIANTS)
 DEFAULT_VARIANTS = ("himem", "no_memory")
