@@ -176,7 +176,6 @@ def pretrain(cfg, run: str | os.PathLike, resume: bool = False, progress: bool =
     if cfg.policy.ground_steps > 0:  # (a'): the pixel query learns where the next grasp is, on single frames
         gm = ground(cfg, run, policy.encoder, store, train_eps, val_eps, resume=resume, progress=progress, allow_changes=allow_changes)
         full["_stage2"]["grounding"] = gm
-        print("stage2/ground: " + ", ".join(f"{k} {v:.3g}" for k, v in gm.items()), flush=True)
     full["_stage2"]["readout_cache"] = use_readout_cache(cfg)
     if use_readout_cache(cfg):  # the pixel query's attention stays as the warmup left it: its readout runs once per frame
         readout = ReadoutSource(policy.encoder, store, cfg.data.cameras, cfg.data.image_size, train_eps, progress=progress,

@@ -212,7 +212,6 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
             gm = ground(cfg, run, model.encoder, store, train_eps, val_eps, resume=resume, progress=progress,
                         allow_changes=allow_changes, out=out / GROUND_DIR, desc=f"{out.name}/ground")
             full["_stage3"]["grounding"] = gm
-            print(f"{out.name}/ground: " + ", ".join(f"{k} {v:.3g}" for k, v in gm.items()), flush=True)
     if point is not None and (use_feature_cache(cfg) or use_stem_cache(cfg) or use_readout_cache(cfg)):
         # cache with the (frozen) encoder weights of the run being resumed (another shape: a named error)
         st = {k: v for k, v in load_safetensors(point.path / "model.safetensors").items() if k.startswith("encoder.")}

@@ -32,13 +32,13 @@ from himem.train.checkpoint import load_checkpoint
 from himem.train.loop import Trainer
 from himem.train.resume import ResumeRules
 
-GROUND_DIR = "ground"  # under RUN/stage2
+GROUND_DIR = "ground"  # under RUN/stage2 (or RUN/stage3 where no Stage II runs)
 
 
 def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps: list[int], val_eps: list[int],
            resume: bool = False, progress: bool = True, allow_changes: bool = False, out: str | os.PathLike | None = None,
            desc: str = "stage2/ground") -> dict:
-    """Train ``encoder.spatial`` and ``encoder.text`` in place (policy.ground_steps steps); returns the metrics.
+    """Train ``encoder.spatial`` and ``encoder.text`` in place (policy.ground_steps steps); prints and returns the metrics.
 
     Checkpoints go to ``out`` (default RUN/stage2/ground; a Stage III without Stage II passes its own).
 
@@ -84,4 +84,5 @@ def ground(cfg, run: str | os.PathLike, encoder, store: EpisodeStore, train_eps:
                 metrics["val/colour_acc"] = colour_accuracy(model, vds)
         except DataError:
             pass  # no validation episode has an event
+    print(f"{desc}: " + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()), flush=True)
     return metrics
