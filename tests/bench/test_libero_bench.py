@@ -33,7 +33,10 @@ SOUP = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
     ({"eval_workers": 0}, r"--eval-workers / --eval-parallel: expected >= 1, got 0, 2"),
     ({"budget_scale": 0.0}, r"--budget-scale: expected > 0"),
     ({"variants": ("himem", "no_memry")}, r"--variants: unknown variant 'no_memry'.*did you mean 'no_memory'"),
-    ({"variants": ("himem", "no_stage2")}, r"--variants: expected himem and no_memory .*--variants himem,no_memory,no_stage2"),
+    ({"variants": ("no_memory", "no_stage2")}, r"--variants: expected himem \(the report compares .*--variants himem,no_memory,no_stage2"),
+    ({"variants": ("himem", "himem")}, r"--variants: expected himem .* each variant once, got \['himem', 'himem'\]"),
+    ({"plus_level": 4}, r"--plus-level: expected one of 1, 2, 3 \(LIBERO-Plus's levels.*leave it out to skip LIBERO-Plus"),
+    ({"plus_level": 1, "plus_episodes": 0}, r"--plus-episodes: expected 1-50 per task and perturbation"),
 ])
 def test_options_name_the_flag_the_value_expected_and_the_fix(tmp_path, change, message):
     with pytest.raises(ConfigError, match=message):
@@ -136,6 +139,71 @@ def test_a_missing_episode_is_named_and_a_stale_marker_is_dropped(tmp_path):
     assert not (done / "eval_himem_libero_object").exists()
 
 
+def _plus_rows(suite: str, wins: dict[str, list[list[int]]]) -> list[dict]:
+    """Grid rows: {perturb: [[success per episode] per task]}."""
+    return [{"suite": suite, "task": t, "episode": e, "perturb": k, "success": bool(ok), "steps": 40}
+            for k, tasks in wins.items() for t, eps in enumerate(tasks) for e, ok in enumerate(eps)]
+
+
+def _write_plus(out: Path, level: int = 1) -> None:
+    """himem: clean 4/4 in each suite, camera 2/4 (object) and 1/4 (spatial), every other dimension 3/4;
+    no_stage2: clean 2/4, every dimension 1/4. Two tasks, two episodes; a line cut by a kill at the end."""
+    dims = ("camera", "robot_init", "language", "light", "background", "noise", "layout")
+    for pol in ("himem", "no_stage2"):
+        for suite in ("libero_object", "libero_spatial"):
+            if pol == "himem":
+                wins = {"clean": [[1, 1], [1, 1]], **{f"{d}:{level}": [[1, 1], [1, 0]] for d in dims}}
+                wins[f"camera:{level}"] = [[1, 0], [1, 0]] if suite == "libero_object" else [[1, 0], [0, 0]]
+            else:
+                wins = {"clean": [[1, 0], [1, 0]], **{f"{d}:{level}": [[1, 0], [0, 0]] for d in dims}}
+            log = out / "liberoplus" / pol / suite / "episodes.jsonl"
+            log.parent.mkdir(parents=True)
+            log.write_text("".join(json.dumps(r) + "\n" for r in _plus_rows(suite, wins)) + '{"suite": "lib')
+
+
+def test_liberoplus_drops_per_suite_and_pooled_then_the_report_and_a_stale_marker(tmp_path):
+    _write_plus(tmp_path)
+    res = B.assemble_plus(tmp_path, ("libero_object", "libero_spatial"), (0, 1), 2, 1, ("himem", "no_stage2"))
+    assert (res["level"], res["episodes"], res["tasks"]) == (1, 2, [0, 1])
+    ob = res["suites"]["libero_object"]["himem"]
+    assert ob["clean_success_rate"] == 1.0 and ob["rows"]["camera:1"]["relative_drop"] == pytest.approx(0.5)
+    assert res["suites"]["libero_spatial"]["himem"]["rows"]["camera:1"]["relative_drop"] == pytest.approx(0.75)
+    pooled = res["pooled"]["himem"]["rows"]["camera:1"]  # 3 of 8 against clean's 8 of 8
+    assert (pooled["episodes"], pooled["successes"], pooled["relative_drop"]) == (8, 3, pytest.approx(5 / 8))
+    assert res["pooled"]["no_stage2"]["rows"]["light:1"]["relative_drop"] == pytest.approx(0.5)  # 2/8 against 4/8
+    assert list(res["pooled"]["himem"]["rows"]) == ["clean"] + [f"{d}:1" for d in ("camera", "robot_init", "language",
+                                                                                   "light", "background", "noise", "layout")]
+    # another level's or another task's rows do not count, and one missing episode is named
+    with pytest.raises(DataError, match=r"libero_object task 0 has no episode 0 under camera:2 .*re-run the command"):
+        B.assemble_plus(tmp_path, ("libero_object",), (0, 1), 2, 2, ("himem",))
+    with pytest.raises(DataError, match=r"libero_spatial task 0 has no episode 2 under clean \(16 missing\)"):
+        B.assemble_plus(tmp_path, ("libero_spatial",), (0, 1), 3, 1, ("himem",))
+
+    _write_logs(tmp_path)
+    demos = {f"{s}_task_{t}": 20 for s in B.SUITES for t in (0, 1)}
+    results = B.assemble_results(tmp_path, ("libero_object", "libero_spatial"), (0, 1), 3, ("expert", "himem"), demos)
+    results["liberoplus"] = res
+    text = B.write_report(tmp_path, results).read_text()
+    assert "## LIBERO-Plus, level 1" in text and "Pooled over the 2 suites:" in text and "### LIBERO-Object" in text
+    assert "| HiMem-WAM: success | HiMem-WAM: rel. drop | w/o Stage II: success | w/o Stage II: rel. drop |" in text
+    assert "| camera:1 | liberoplus | 37.5% (3/8) | 62.5% | 25.0% (2/8) | 50.0% |" in text
+
+    done = tmp_path / ".done"
+    done.mkdir()
+    log = tmp_path / "liberoplus" / "himem" / "libero_object" / "episodes.jsonl"
+    (done / "liberoplus1_himem_libero_object").write_text(json.dumps(str(log)))
+    p = SimpleNamespace(done=done)
+    o = B.LiberoOptions(out=tmp_path, tasks=(0, 1), plus_level=1, plus_episodes=2)
+    assert B._plus_finished(p, o, "liberoplus1_himem_libero_object")
+    o = B.LiberoOptions(out=tmp_path, tasks=(0, 1), plus_level=1, plus_episodes=3)  # more episodes on a re-run
+    assert not B._plus_finished(p, o, "liberoplus1_himem_libero_object")
+    assert not (done / "liberoplus1_himem_libero_object").exists()
+    args = B._plus_args(B.LiberoOptions(out=tmp_path, tasks=(0, 2), plus_level=2, plus_episodes=3, max_steps=30),
+                        "libero_object", "ws://h:1", tmp_path)
+    assert args[:1] == ["grid"] and args[args.index("--level") + 1] == "2" and args[args.index("--episodes") + 1] == "3"
+    assert args[args.index("--tasks") + 1] == "0,2" and args[args.index("--max-steps") + 1] == "30"
+
+
 class _Steps:
     """The parts of the bench's Pipeline that ``_side_by_side`` uses."""
 
@@ -180,7 +248,7 @@ def test_in_the_libero_venv_the_whole_benchmark_on_one_task_then_a_resume_that_r
     out = tmp_path / "bench"
     cmd = [sys.executable, "-m", "himem.cli.main", "bench", "libero", "--out", str(out), "--suites", "libero_object",
            "--tasks", "0", "--episodes", "2", "--eval-episodes", "1", "--max-steps", "20", "--videos", "1",
-           "--preset", "tiny", "--env-python", str(ENV_PY), "--no-progress"]
+           "--preset", "tiny", "--plus-level", "1", "--plus-episodes", "1", "--env-python", str(ENV_PY), "--no-progress"]
     r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, check=False, timeout=1500)
     assert r.returncode == 0, (r.stdout[-3000:], r.stderr[-3000:])
     res = json.loads((out / "results.json").read_text())
@@ -197,8 +265,14 @@ def test_in_the_libero_venv_the_whole_benchmark_on_one_task_then_a_resume_that_r
     for pol in ("himem", "no_memory"):
         row = json.loads((out / "eval" / pol / "libero_object" / "episodes.jsonl").read_text())
         assert 1 <= row["steps"] <= 20 and row["size"] == 32 and Path(row["video"]).stat().st_size > 0
-    logs = {p: p.read_bytes() for p in out.glob("eval/*/*/episodes.jsonl")}
-    assert len(logs) == 3
+    plus = res["liberoplus"]  # LIBERO-Plus: clean and the seven dimensions at level 1, one episode each, per variant
+    assert (plus["level"], plus["episodes"], plus["tasks"]) == (1, 1, [0]) and set(plus["pooled"]) == {"himem", "no_memory"}
+    rows = plus["pooled"]["himem"]["rows"]
+    assert list(rows) == ["clean"] + [f"{d}:1" for d in ("camera", "robot_init", "language", "light", "background", "noise",
+                                                          "layout")] and all(r["episodes"] == 1 for r in rows.values())
+    assert "## LIBERO-Plus, level 1" in (out / "report.md").read_text()
+    logs = {p: p.read_bytes() for p in [*out.glob("eval/*/*/episodes.jsonl"), *out.glob("liberoplus/*/*/episodes.jsonl")]}
+    assert len(logs) == 5
     seconds = (out / ".done" / "step_seconds.json").read_text()
 
     r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, check=False, timeout=600)  # resumes: nothing left
@@ -206,8 +280,9 @@ def test_in_the_libero_venv_the_whole_benchmark_on_one_task_then_a_resume_that_r
     started = [x for x in r.stdout.splitlines() if re.search(r"^\[(quickstart|bench libero) [\d:]+\] .* \.\.\.$", x)]
     assert not started, started
     for step in ("collect_libero_object", "import_demos", "stage1", "stage2", "stage3_himem", "eval_expert_libero_object",
-                 "eval_himem_libero_object", "eval_no_memory_libero_object"):
+                 "eval_himem_libero_object", "eval_no_memory_libero_object", "liberoplus_fetch",
+                 "liberoplus1_himem_libero_object", "liberoplus1_no_memory_libero_object"):
         assert f"{step}: done already, skipping" in r.stdout
-    assert {p: p.read_bytes() for p in out.glob("eval/*/*/episodes.jsonl")} == logs
+    assert {p: p.read_bytes() for p in [*out.glob("eval/*/*/episodes.jsonl"), *out.glob("liberoplus/*/*/episodes.jsonl")]} == logs
     assert (out / ".done" / "step_seconds.json").read_text() == seconds
     assert json.loads((out / "results.json").read_text())["tasks"] == res["tasks"]

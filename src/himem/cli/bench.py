@@ -51,8 +51,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     li.add_argument("--eval-workers", type=int, default=1, help="env processes per evaluation client (its --workers)")
     li.add_argument("--eval-parallel", type=int, default=2, help="evaluations (policy x suite) and collections at once")
     li.add_argument("--budget-scale", type=float, default=1.0, help="multiply every stage's training steps")
+    li.add_argument("--plus-level", type=int, default=None,
+                    help="also evaluate every trained variant under LIBERO-Plus's seven dimensions at this level (1-3)")
+    li.add_argument("--plus-episodes", type=int, default=5, help="LIBERO-Plus episodes per task and perturbation")
     li.add_argument("--publish", action="store_true",
-                    help="copy the results to benchmarks/results/libero.json and <suite>.json")
+                    help="copy the results to benchmarks/results/libero.json, <suite>.json (and libero_plus.json)")
     li.add_argument("--no-progress", action="store_true", help="no progress output")
     li.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
 
@@ -121,7 +124,8 @@ def _libero(args: argparse.Namespace) -> int:
                          preset=args.preset, variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()),
                          env_python=args.env_python, eval_workers=args.eval_workers, eval_parallel=args.eval_parallel,
                          budget_scale=args.budget_scale, overrides=[*args.overrides, *getattr(args, "extra_overrides", [])],
-                         publish=args.publish, progress=not args.no_progress)
+                         plus_level=args.plus_level, plus_episodes=args.plus_episodes, publish=args.publish,
+                         progress=not args.no_progress)
     print(run(opts).read_text())
     return 0
 
