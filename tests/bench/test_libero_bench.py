@@ -33,8 +33,9 @@ SOUP = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
     ({"eval_workers": 0}, r"--eval-workers / --eval-parallel: expected >= 1, got 0, 2"),
     ({"budget_scale": 0.0}, r"--budget-scale: expected > 0"),
     ({"variants": ("himem", "no_memry")}, r"--variants: unknown variant 'no_memry'.*did you mean 'no_memory'"),
-    ({"variants": ("no_memory", "no_stage2")}, r"--variants: expected himem \(the report compares .*--variants himem,no_memory,no_stage2"),
-    ({"variants": ("himem", "himem")}, r"--variants: expected himem .* each variant once, got \['himem', 'himem'\]"),
+    ({"variants": ("himem", "no_stage2")}, r"--variants: expected himem and no_memory .*--variants himem,no_memory,no_stage2"),
+    ({"plus_variants": ("himem", "no_stage2")}, (r"--plus-variants: expected some of the trained variants \(himem, "
+                                                r"no_memory\), got \['himem', 'no_stage2'\]")),
     ({"plus_level": 4}, r"--plus-level: expected one of 1, 2, 3 \(LIBERO-Plus's levels.*leave it out to skip LIBERO-Plus"),
     ({"plus_level": 1, "plus_episodes": 0}, r"--plus-episodes: expected 1-50 per task and perturbation"),
 ])
@@ -194,6 +195,7 @@ def test_liberoplus_drops_per_suite_and_pooled_then_the_report_and_a_stale_marke
     (done / "liberoplus1_himem_libero_object").write_text(json.dumps(str(log)))
     p = SimpleNamespace(done=done)
     o = B.LiberoOptions(out=tmp_path, tasks=(0, 1), plus_level=1, plus_episodes=2)
+    assert o.plus_variants == ("himem", "no_memory")  # every trained variant unless told
     assert B._plus_finished(p, o, "liberoplus1_himem_libero_object")
     o = B.LiberoOptions(out=tmp_path, tasks=(0, 1), plus_level=1, plus_episodes=3)  # more episodes on a re-run
     assert not B._plus_finished(p, o, "liberoplus1_himem_libero_object")

@@ -173,6 +173,7 @@ class LiberoOptions:
     overrides: list[str] = field(default_factory=list)  # config overrides for every stage, after LIBERO_OVERRIDES
     plus_level: int | None = None  # LIBERO-Plus's seven dimensions at this level (1-3) for every trained variant; None: not run
     plus_episodes: int = 5  # per task, perturbation and variant under --plus-level (episode i from init state i)
+    plus_variants: tuple[str, ...] | None = None  # the variants LIBERO-Plus evaluates; None: every trained variant
     publish: bool = False  # copy the results to benchmarks/results/libero.json and <suite>.json (libero_object.json)
     progress: bool = True
 
@@ -208,9 +209,15 @@ class LiberoOptions:
         if bad:
             raise ConfigError(f"--variants: unknown variant {bad[0]!r}{closest(bad[0], list(VARIANTS))}; give a comma "
                               f"list of {', '.join(VARIANTS)}")
-        if "himem" not in self.variants or len(set(self.variants)) != len(self.variants):
-            raise ConfigError(f"--variants: expected himem (the report compares the others with it) and each variant "
-                              f"once, got {list(self.variants)}; e.g. --variants himem,no_memory,no_stage2")
+        if "himem" not in self.variants or "no_memory" not in self.variants or len(set(self.variants)) != len(self.variants):
+            raise ConfigError(f"--variants: expected himem and no_memory (the report compares them), each once, got "
+                              f"{list(self.variants)}; e.g. --variants himem,no_memory,no_stage2")
+        self.plus_variants = self.variants if self.plus_variants is None else tuple(self.plus_variants)
+        bad = [v for v in self.plus_variants if v not in self.variants]
+        if bad or not self.plus_variants:
+            raise ConfigError(f"--plus-variants: expected some of the trained variants ({', '.join(self.variants)}), got "
+                              f"{list(self.plus_variants)}; e.g. --plus-variants himem,no_stage2 with --variants "
+                              "himem,no_memory,no_stage2")
         if self.plus_level is not None and self.plus_level not in PLUS_LEVELS:
             raise ConfigError(f"--plus-level: expected one of {', '.join(map(str, PLUS_LEVELS))} (LIBERO-Plus's levels, "
                               f"docs/libero_plus.md), got {self.plus_level}; leave it out to skip LIBERO-Plus")
@@ -500,7 +507,7 @@ def run(opts: LiberoOptions) -> Path:
     if opts.plus_level is not None:  # LIBERO-Plus: the same checkpoints, clean and the seven dimensions
         p.step("liberoplus_fetch", lambda: _run_client(opts, ["fetch"], "himem.envclients.libero_plus") or "fetched")
         _side_by_side(p, opts, {f"liberoplus{opts.plus_level}_{v}_{s}": (_plus_served_job, (opts, v, ck, s))
-                                for v, ck in ckpts.items() for s in opts.suites},
+                                for v, ck in ckpts.items() if v in opts.plus_variants for s in opts.suites},
                       finished=functools.partial(_plus_finished, p, opts), processes=True)
 
     policies = ("expert", *ckpts)
@@ -512,7 +519,8 @@ def run(opts: LiberoOptions) -> Path:
     results["collection"] = {s: json.loads((demos[s] / "summary.json").read_text())["tasks"] for s in opts.suites}
     results["protocol"] = PROTOCOL + (f"; episodes cut at {opts.max_steps} steps (--max-steps)" if opts.max_steps else "")
     if opts.plus_level is not None:
-        results["liberoplus"] = assemble_plus(out, opts.suites, opts.tasks, opts.plus_episodes, opts.plus_level, tuple(ckpts))
+        results["liberoplus"] = assemble_plus(out, opts.suites, opts.tasks, opts.plus_episodes, opts.plus_level,
+                                              tuple(v for v in ckpts if v in opts.plus_variants))
     atomic_write_text(out / "results.json", json.dumps(results, indent=2, default=str))
     for s in results["suites"]:
         atomic_write_text(out / f"results_{s}.json", json.dumps(suite_view(results, s), indent=2, default=str))

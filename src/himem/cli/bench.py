@@ -54,6 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     li.add_argument("--plus-level", type=int, default=None,
                     help="also evaluate every trained variant under LIBERO-Plus's seven dimensions at this level (1-3)")
     li.add_argument("--plus-episodes", type=int, default=5, help="LIBERO-Plus episodes per task and perturbation")
+    li.add_argument("--plus-variants", default=None, help="comma list of the trained variants LIBERO-Plus evaluates "
+                                                          "(default: all of --variants)")
     li.add_argument("--publish", action="store_true",
                     help="copy the results to benchmarks/results/libero.json, <suite>.json (and libero_plus.json)")
     li.add_argument("--no-progress", action="store_true", help="no progress output")
@@ -124,7 +126,9 @@ def _libero(args: argparse.Namespace) -> int:
                          preset=args.preset, variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()),
                          env_python=args.env_python, eval_workers=args.eval_workers, eval_parallel=args.eval_parallel,
                          budget_scale=args.budget_scale, overrides=[*args.overrides, *getattr(args, "extra_overrides", [])],
-                         plus_level=args.plus_level, plus_episodes=args.plus_episodes, publish=args.publish,
+                         plus_level=args.plus_level, plus_episodes=args.plus_episodes,
+                         plus_variants=None if args.plus_variants is None else
+                         tuple(v.strip() for v in args.plus_variants.split(",") if v.strip()), publish=args.publish,
                          progress=not args.no_progress)
     print(run(opts).read_text())
     return 0
