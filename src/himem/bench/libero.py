@@ -171,7 +171,7 @@ class LiberoOptions:
     eval_parallel: int = 2  # evaluations (policy x suite) and collections (suites) run at once
     budget_scale: float = 1.0  # multiplies every stage's training steps (QuickstartOptions.budget_scale)
     overrides: list[str] = field(default_factory=list)  # config overrides for every stage, after LIBERO_OVERRIDES
-    plus_level: int | None = None  # LIBERO-Plus's seven dimensions at this level (1-3) for every trained variant; None: not run
+    plus_level: int | None = None  # LIBERO-Plus's seven dimensions at this level (1-3) for plus_variants; None: not run
     plus_episodes: int = 5  # per task, perturbation and variant under --plus-level (episode i from init state i)
     plus_variants: tuple[str, ...] | None = None  # the variants LIBERO-Plus evaluates; None: every trained variant
     publish: bool = False  # copy the results to benchmarks/results/libero.json and <suite>.json (libero_object.json)
@@ -505,7 +505,7 @@ def run(opts: LiberoOptions) -> Path:
     _side_by_side(p, opts, {f"eval_{v}_{s}": (_eval_served_job, (opts, v, ck, s)) for v, ck in ckpts.items()
                             for s in opts.suites}, finished=evaluated, processes=True)
     if opts.plus_level is not None:  # LIBERO-Plus: the same checkpoints, clean and the seven dimensions
-        p.step("liberoplus_fetch", lambda: _run_client(opts, ["fetch"], "himem.envclients.libero_plus") or "fetched")
+        p.step("liberoplus_fetch", lambda: _fetch_plus(opts))
         _side_by_side(p, opts, {f"liberoplus{opts.plus_level}_{v}_{s}": (_plus_served_job, (opts, v, ck, s))
                                 for v, ck in ckpts.items() if v in opts.plus_variants for s in opts.suites},
                       finished=functools.partial(_plus_finished, p, opts), processes=True)
@@ -633,6 +633,12 @@ def _serve_and_run(opts: LiberoOptions, ckpt: str, client: Callable[[str], None]
             client(f"ws://127.0.0.1:{srv.port}")
     finally:
         torch.set_num_threads(threads)
+
+
+def _fetch_plus(opts: LiberoOptions) -> str:
+    """LIBERO-Plus's task files into the LIBERO venv's cache (``libero_plus fetch``; at once when they are there)."""
+    _run_client(opts, ["fetch"], "himem.envclients.libero_plus")
+    return "fetched"
 
 
 def _plus_served_job(opts: LiberoOptions, variant: str, ckpt: str, suite: str) -> str:
