@@ -565,8 +565,9 @@ def _side_by_side(p, opts: LiberoOptions, jobs: dict[str, tuple[Any, tuple]],
     ``finished(marker)`` says whether a step is done (default: its marker exists)."""
     finished = finished or (lambda k: (p.done / k).exists())
     todo = {k: job for k, job in jobs.items() if not finished(k)}
-    for k in jobs.keys() - todo.keys():
-        _say(f"{k}: done already, skipping")
+    for k in jobs:
+        if k not in todo:  # in the steps' order
+            _say(f"{k}: done already, skipping")
     n = min(opts.eval_parallel, len(todo))
     if n <= 1:
         for k, (fn, args) in todo.items():
