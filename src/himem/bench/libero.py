@@ -531,30 +531,32 @@ def run(opts: LiberoOptions) -> Path:
     return report
 
 
-def _finished(p, opts: LiberoOptions, name: str) -> bool:
-    """An evaluation's marker stands only while its log holds every episode asked for now (a re-run with more
-    --eval-episodes drops it, and the client adds the missing episodes)."""
+def _marker_stands(p, name: str, complete: Callable[[Path], bool]) -> bool:
+    """A step's marker (it holds its log's path) stands only while ``complete(log)`` holds; otherwise it is dropped, so
+    a re-run that asks for more episodes runs the client again, which adds the missing ones."""
     if not (p.done / name).exists():
         return False
-    log = Path(json.loads((p.done / name).read_text()))
-    if missing_episodes(log, opts.tasks, opts.eval_episodes) == 0:
+    if complete(Path(json.loads((p.done / name).read_text()))):
         return True
     (p.done / name).unlink()
     return False
 
 
+def _finished(p, opts: LiberoOptions, name: str) -> bool:
+    """An evaluation's marker stands while its log holds every episode asked for now (--eval-episodes)."""
+    return _marker_stands(p, name, lambda log: missing_episodes(log, opts.tasks, opts.eval_episodes) == 0)
+
+
 def _plus_finished(p, opts: LiberoOptions, name: str) -> bool:
-    """A LIBERO-Plus grid's marker stands only while its log holds every (task, episode, perturbation) asked for now."""
-    if not (p.done / name).exists():
-        return False
-    log = Path(json.loads((p.done / name).read_text()))
-    suite = log.parent.name
-    try:
-        _plus_rows(log, suite, opts.tasks, opts.plus_episodes, int(opts.plus_level))
-        return True
-    except DataError:
-        (p.done / name).unlink()
-        return False
+    """A LIBERO-Plus grid's marker stands while its log holds every (task, episode, perturbation) asked for now."""
+    def complete(log: Path) -> bool:
+        try:
+            _plus_rows(log, log.parent.name, opts.tasks, opts.plus_episodes, int(opts.plus_level))
+            return True
+        except DataError:
+            return False
+
+    return _marker_stands(p, name, complete)
 
 
 def _side_by_side(p, opts: LiberoOptions, jobs: dict[str, tuple[Any, tuple]],

@@ -52,7 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     li.add_argument("--eval-parallel", type=int, default=2, help="evaluations (policy x suite) and collections at once")
     li.add_argument("--budget-scale", type=float, default=1.0, help="multiply every stage's training steps")
     li.add_argument("--plus-level", type=int, default=None,
-                    help="also evaluate every trained variant under LIBERO-Plus's seven dimensions at this level (1-3)")
+                    help="also evaluate --plus-variants under LIBERO-Plus's seven dimensions at this level (1-3)")
     li.add_argument("--plus-episodes", type=int, default=5, help="LIBERO-Plus episodes per task and perturbation")
     li.add_argument("--plus-variants", default=None, help="comma list of the trained variants LIBERO-Plus evaluates "
                                                           "(default: all of --variants)")
@@ -100,13 +100,18 @@ def main(args: argparse.Namespace) -> int:
     # lazy: `himem bench --help` builds its parser without numpy or torch (cli/main.py)
     from himem.bench.metaworld import MT10, MetaWorldOptions, run
 
-    tasks = MT10 if args.tasks == "mt10" else tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    tasks = MT10 if args.tasks == "mt10" else _csv(args.tasks)
     opts = MetaWorldOptions(out=Path(args.out), tasks=tasks, episodes=args.episodes, eval_episodes=args.eval_episodes,
                             camera=args.camera, size=args.size, videos=args.videos, env_python=args.env_python,
                             settle=args.settle, budget_scale=args.budget_scale,
                             overrides=[*args.overrides, *getattr(args, "extra_overrides", [])])
     print(run(opts).read_text())
     return 0
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    """A comma list's items, stripped, empty ones left out."""
+    return tuple(x.strip() for x in text.split(",") if x.strip())
 
 
 def _libero(args: argparse.Namespace) -> int:
@@ -120,15 +125,14 @@ def _libero(args: argparse.Namespace) -> int:
             tasks = tuple(int(t) for t in args.tasks.split(",") if t.strip())
         except ValueError:
             raise ConfigError(f"--tasks {args.tasks!r}: expected 'all' or a comma list of task indices, e.g. 0,3") from None
-    opts = LiberoOptions(out=Path(args.out), suites=tuple(s.strip() for s in args.suites.split(",") if s.strip()),
+    opts = LiberoOptions(out=Path(args.out), suites=_csv(args.suites),
                          tasks=tasks, episodes=args.episodes, eval_episodes=args.eval_episodes, size=args.size,
                          noise=args.noise, settle=args.settle, videos=args.videos, max_steps=args.max_steps,
-                         preset=args.preset, variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()),
+                         preset=args.preset, variants=_csv(args.variants),
                          env_python=args.env_python, eval_workers=args.eval_workers, eval_parallel=args.eval_parallel,
                          budget_scale=args.budget_scale, overrides=[*args.overrides, *getattr(args, "extra_overrides", [])],
                          plus_level=args.plus_level, plus_episodes=args.plus_episodes,
-                         plus_variants=None if args.plus_variants is None else
-                         tuple(v.strip() for v in args.plus_variants.split(",") if v.strip()), publish=args.publish,
+                         plus_variants=None if args.plus_variants is None else _csv(args.plus_variants), publish=args.publish,
                          progress=not args.no_progress)
     print(run(opts).read_text())
     return 0
@@ -148,7 +152,7 @@ def _peers(args: argparse.Namespace) -> int:
         raise ConfigError(f"--multipliers {args.multipliers!r}: expected a comma list of numbers, e.g. 1,4") from None
     flags = {pol: shlex.split(getattr(args, f"{pol}_flags")) for pol in ("act", "diffusion") if getattr(args, f"{pol}_flags")}
     opts = PeersOptions(quickstart=Path(args.quickstart), out=Path(args.out),
-                        policies=tuple(x.strip() for x in args.policies.split(",") if x.strip()), multipliers=multipliers,
+                        policies=_csv(args.policies), multipliers=multipliers,
                         sizes=args.sizes, tiny=args.tiny, lerobot_env=Path(args.lerobot_env), parallel=args.parallel, threads=args.threads,
                         batch_size=args.batch_size, probe_steps=args.probe_steps, probe_warmup=args.probe_warmup,
                         max_steps=args.max_steps, train_seconds=args.train_seconds,
