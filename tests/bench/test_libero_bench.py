@@ -262,6 +262,8 @@ def test_in_the_libero_venv_the_whole_benchmark_on_one_task_then_a_resume_that_r
     assert res["config"]["preset"] == "tiny" and res["config"]["data"]["cameras"] == ["agentview", "wrist"]
     assert res["config"]["subgoal"]["gripper_dims"] == [6] and res["config"]["options"]["max_steps"] == 20
     assert res["config"]["versions"]["libero"]["robosuite"] == "1.4.0" and res["collection"]["libero_object"][SOUP]["episodes"] == 2
+    runs = res["config"]["versions"]["invocations"]  # the code that started the run, not only the one that reported
+    assert runs[0]["steps_done_before"] == 0 and res["config"]["versions"]["commit"] == runs[0]["commit"]
     assert json.loads((out / "results_libero_object.json").read_text())["suite"] == "libero_object"
     assert "| policy | LIBERO-Object | Average |" in (out / "report.md").read_text()
     for pol in ("himem", "no_memory"):

@@ -254,6 +254,25 @@ def test_wall_time_of_a_killed_invocation_counts(tmp_path, monkeypatch):
     assert float((tmp_path / "q" / ".done" / "wall_seconds").read_text()) == 42.0
 
 
+def test_each_invocation_records_the_code_that_ran(tmp_path, monkeypatch):
+    """A run killed and resumed under another commit says which commit started it and which resumed it, and how
+    many steps were done before each; the record is not mistaken for a step marker."""
+    from himem.quickstart import run as qrun
+    from himem.train import seed as tseed
+
+    commit = ["a" * 40]
+    monkeypatch.setattr(tseed, "code_version", lambda: {"himem": "x", "commit": commit[0], "dirty": False})
+    p = qrun.Pipeline(QuickstartOptions(out=tmp_path / "q", preset="tiny"))
+    p.step("a", lambda: None)
+    commit[0] = "b" * 40
+    p2 = qrun.Pipeline(QuickstartOptions(out=tmp_path / "q", preset="tiny"))
+    rows = p2.invocations()
+    assert [r["commit"] for r in rows] == ["a" * 40, "b" * 40]
+    assert [r["steps_done_before"] for r in rows] == [0, 1]  # wall_seconds and the record itself are not steps
+    (tmp_path / "q" / ".done" / qrun.INVOCATIONS).write_text("{not json")
+    assert qrun.Pipeline(QuickstartOptions(out=tmp_path / "q", preset="tiny")).invocations()[-1]["commit"] == "b" * 40
+
+
 def test_results_table_means():
     r = {"tasks": {"a": {"memory": "M1", "episodes": 2, "success": {"himem": 1.0, "no_memory": 0.5}},
                    "b": {"memory": "M1", "episodes": 2, "success": {"himem": 0.5, "no_memory": 0.0}}}}

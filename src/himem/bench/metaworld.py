@@ -160,7 +160,7 @@ def run(opts: MetaWorldOptions) -> Path:
     _eval_variants(p, opts, ckpts, common)
 
     results: dict[str, Any] = {"tasks": {}, "wall_seconds": p.wall_seconds(), "step_seconds": {},
-                               "config": to_dict(p.cfg), "metaworld": {
+                               "config": to_dict(p.cfg), "invocations": p.invocations(), "metaworld": {
                                    "options": {k: (str(x) if isinstance(x, Path) else x) for k, x in vars(opts).items()},
                                    "collection": json.loads((demos / "summary.json").read_text())["tasks"],
                                    "protocol": "metaworld.MT10 train goals, episode i on goal i mod 50, <= 500 steps, "

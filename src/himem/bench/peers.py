@@ -562,8 +562,11 @@ class Peers:
                               "rebuild it with `make env-lerobot`")
         import torch
 
+        from himem.train.seed import code_version
+
         return {"peer": json.loads(r.stdout.strip().splitlines()[-1]),
-                "main": {"himem": himem.__version__, "torch": torch.__version__, "python": sys.version.split()[0]}}
+                "main": {"himem": himem.__version__, "torch": torch.__version__, "python": sys.version.split()[0]},
+                "code": code_version()}  # recorded once, when the run starts (the `versions` step)
 
     def export(self) -> dict[str, Any]:
         if (self.dataset / "meta" / "info.json").is_file():  # exported by a run killed before its marker

@@ -114,6 +114,10 @@ class QuickstartOptions:
 # match), and any field named for how the work is scheduled rather than what is trained.
 RESUME_EXEMPT_KEYS = ("config.data.store", "config.preset")
 RESUME_EXEMPT_SUFFIXES = (".threads", ".workers", ".num_workers", ".device", ".save_every", ".log_every", ".keep_last")
+# Files of DIR/.done/ that are not step markers: the experiment's record, the wall time, the benchmarks' step times
+# (bench/metaworld.py, bench/libero.py) and the invocations' record
+INVOCATIONS = "invocations.json"
+RUN_FILES = ("experiment.json", "wall_seconds", "step_seconds.json", INVOCATIONS)
 
 
 def _resume_exempt(key: str) -> bool:
@@ -152,6 +156,7 @@ class Pipeline:
         self._wall_file = self.done / "wall_seconds"
         self._wall_base = float(self._wall_file.read_text()) if self._wall_file.exists() else 0.0
         self._t0 = time.time()
+        self._record_invocation()
         cfg = apply_overrides(get_preset(opts.preset), [f"data.store={self.data}"])
         self.cfg: HiMemConfig = apply_overrides(cfg, [*scaled_budget(cfg, opts.budget_scale), *opts.overrides])
         self.image_size = self.cfg.data.image_size  # frames are rendered at the size the models train on
@@ -187,6 +192,28 @@ class Pipeline:
     def record_wall(self) -> None:
         if mp_parent_process() is None:  # the main process only (evaluation workers build a Pipeline too)
             atomic_write_text(self._wall_file, str(self.wall_seconds()))
+
+    def _record_invocation(self) -> None:
+        """Append this invocation's code version to ``.done/invocations.json`` (the main process only): a run that
+        was killed and resumed under another commit says which commits ran which steps."""
+        if mp_parent_process() is not None:
+            return
+        from himem.train.seed import code_version  # lazy: torch
+
+        done = [m for m in self.done.iterdir() if m.is_file() and m.name not in RUN_FILES and not m.name.startswith(".")]
+        rows = self.invocations()
+        rows.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **code_version(), "steps_done_before": len(done)})
+        atomic_write_text(self.done / INVOCATIONS, json.dumps(rows, indent=2))
+
+    def invocations(self) -> list[dict[str, Any]]:
+        """Every invocation of this run so far, oldest first: when it started, himem's version, the commit (None
+        outside a git checkout), whether the tree was dirty, and how many steps were already done."""
+        f = self.done / INVOCATIONS
+        try:
+            rows = json.loads(f.read_text()) if f.exists() else []
+        except ValueError:
+            rows = []  # a damaged record is started afresh: it describes provenance, not the run's state
+        return rows if isinstance(rows, list) else []
 
     def step(self, name: str, fn: Callable[[], Any]) -> Any:
         marker = self.done / name
@@ -502,7 +529,7 @@ def _run_one(opts: QuickstartOptions) -> tuple[Path, dict[str, Any], dict[str, l
     wall = p.wall_seconds()
     results: dict[str, Any] = {"tasks": {}, "wall_seconds": wall, "config": to_dict(p.cfg),
                                "quickstart": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(opts).items()},
-                               "step_seconds": p.timings, "machine": numerics_info()}
+                               "step_seconds": p.timings, "machine": numerics_info(), "invocations": p.invocations()}
     media: dict[str, list[str]] = {"Rollout videos": [], "Memory-write timelines": [], "Skill segmentation": []}
     demos_in_store = EpisodeStore(p.data).task_counts()  # what was trained on (a resumed run keeps its old store)
     for task, per in evals.items():

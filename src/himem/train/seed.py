@@ -35,3 +35,27 @@ def numerics_info() -> dict:
             "torch": torch.__version__, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
             "env": {k: os.environ[k] for k in NUMERICS_ENV if k in os.environ}}
+
+
+def code_version() -> dict:
+    """Which code ran: himem's version and, where himem runs from a git checkout, its commit and whether the work
+    tree had uncommitted changes (``dirty``); ``commit`` is None outside a checkout or without git."""
+    import subprocess
+    from pathlib import Path
+
+    import himem
+
+    root = Path(himem.__file__).resolve().parents[2]
+    out = {"himem": himem.__version__, "commit": None, "dirty": None}
+    if not (root / ".git").exists():
+        return out
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=False)
+        status = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                                capture_output=True, text=True, timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return out
+    if head.returncode == 0:
+        out["commit"] = head.stdout.strip()
+        out["dirty"] = bool(status.stdout.strip()) if status.returncode == 0 else None
+    return out
