@@ -12,7 +12,7 @@ pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium")
 
 from himem.envs import make_env
-from himem.envs.experts import GRIP_TOL, PHASE_NAMES, RELEASE_TOL, make_expert
+from himem.envs.experts import FINE_TOL, GRIP_TOL, HOME_TOL, PHASE_NAMES, RELEASE_TOL, make_expert
 from himem.envs.record import DEFAULT_NOISE, DEFAULT_NOISE_PROB, perturb_action
 
 pytestmark = pytest.mark.sim
@@ -51,3 +51,40 @@ def test_release_tolerance_wider_than_grasp():
     assert sum(o > GRIP_TOL for o in rel) >= 2, sorted(rel)[-5:]  # with GRIP_TOL for releases: none (max 0.71 cm)
     grasp = _first_event_offsets("pick_place", "grasp", lambda w: f"block{w.s.target}", range(20))
     assert max(grasp) <= GRIP_TOL + 1e-6
+
+
+def _departure_offsets(task: str, seeds: range) -> list[float]:
+    """Noisy rollouts (collection noise): where the arm is (m from its start pose) at the expert's first action after
+    the return home and the delay that follows it (the departure to the next phase)."""
+    env = make_env(task, image_size=24, render=False, delay=2)
+    home = PHASE_NAMES.index("home")
+    out = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        ex = make_expert(env)
+        ex.reset(seed)
+        rng = np.random.default_rng(seed)
+        went_home = False
+        for _ in range(env.max_steps):
+            a = ex.select_action(obs)
+            w = env.world
+            if went_home and ex.phases[-1] not in (home, PHASE_NAMES.index("wait")):
+                out.append(float(np.linalg.norm(w.arms[0].pos - w.homes[0])))
+                break
+            went_home = went_home or ex.phases[-1] == home
+            held = w.hold_left > 0
+            obs, _, term, trunc, _ = env.step(a if held else perturb_action(a, rng, DEFAULT_NOISE, DEFAULT_NOISE_PROB))
+            assert not (term or trunc), f"{task} seed {seed}: ended before the departure after the return home"
+    env.close()
+    return out
+
+
+def test_the_return_home_ends_within_home_tol_so_departures_are_seen_off_the_exact_pose():
+    """The return home ends once within HOME_TOL (9 mm), inside the world's 1 cm box that starts the delay, so some
+    noisy demonstrations leave home from a few millimetres off the start pose, where a learned policy stands. With
+    FINE_TOL (5 mm) the expert corrected to within 3.8 mm first (60 episodes), and a policy that stood 5-8 mm off never
+    saw a departure from there: it stayed until the time ran out."""
+    assert FINE_TOL < HOME_TOL < 0.01  # the world's home box is 1 cm per axis
+    off = _departure_offsets("put_back_block", range(60))
+    assert len(off) == 60 and max(off) <= HOME_TOL + 1e-6
+    assert sum(o > FINE_TOL for o in off) >= 3, sorted(off)[-8:]

@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--videos", type=int, default=2, help="mp4 rollouts per task and variant")
     p.add_argument("--cue-swap-layouts", type=int, default=8,
                    help="layouts of the cue-swap test per memory task and variant (does the policy use the cue?); 0 = off")
-    p.add_argument("--workers", type=int, default=2, help="worker processes for collection and evaluation")
+    p.add_argument("--workers", type=int, default=2, help="worker processes for collection, optical flow and evaluation")
     p.add_argument("--parallel-variants", type=int, default=2,
                    help="Stage III variants trained at once, each in its own process (1 = one after the other)")
     p.add_argument("--seeds", type=int, default=1,

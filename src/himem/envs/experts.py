@@ -3,7 +3,8 @@
 Every motion primitive is a speed-limited feedback controller: from offset ``d`` to its target it moves
 ``d / ceil(|d| / SPEED)`` (equal steps of at most 5 cm that land exactly), and ends once within a tolerance
 (``COARSE_TOL`` for a waypoint such as the hover point above a block, ``GRIP_TOL`` for the descent to a grasp,
-``RELEASE_TOL`` for the descent to a release, ``FINE_TOL`` where precision matters more: a press, the return home).
+``RELEASE_TOL`` for the descent to a release, ``HOME_TOL`` for the return home, ``FINE_TOL`` where precision matters
+more: a press).
 So the action depends only on where the gripper is relative to its target, never on how long the primitive has
 run, and the expert recovers from wherever a disturbance leaves it (``himem collect --noise`` relies on this, see
 ``himem.envs.record.record_episode``).
@@ -31,7 +32,7 @@ PHASE_NAMES = ["observe", "wait", "reach", "grasp", "lift", "carry", "release", 
 HOVER = 0.12
 TRANSIT, VERT = 20, 8  # step caps of a transit / a vertical move (undisturbed, reached after ceil(distance / SPEED))
 SPEED = 0.05  # m per step of a move primitive
-FINE_TOL = 0.005  # a move that must end precisely (a press, the return home): done within 5 mm
+FINE_TOL = 0.005  # a move that must end precisely (a press): done within 5 mm
 COARSE_TOL = 0.015  # a move to a waypoint (hover above a target, lift, retreat): done within 1.5 cm
 GRIP_TOL = 0.01  # the descent before a grasp: done within 1 cm (the world grasps within 2.2 cm). At 5 mm (then
 #                  also the release's tolerance) a learned policy that hovered 5-10 mm off never saw the gripper
@@ -40,6 +41,10 @@ RELEASE_TOL = 0.015  # the descent before a release: done within 1.5 cm (a block
 #                  the noisy demonstrations released at most 0.71 cm off their target (90% within 0.30 cm), and a
 #                  learned policy that came down 1.1 cm off the mat never saw a release there: it held the block
 #                  until the time ran out (put_back_block)
+HOME_TOL = 0.009  # the return home: done within 9 mm (the world's "back at the start pose" box is 1 cm per axis, so
+#                  the delay still begins). At FINE_TOL the noisy demonstrations nearly always corrected to the exact
+#                  start pose before the lamp turned green, and a learned policy that stood 5-8 mm off never saw a
+#                  departure from there: it stayed until the time ran out (put_back_block, seed 1 of the quickstart)
 
 
 class ScriptedExpert:
@@ -116,7 +121,7 @@ class ScriptedExpert:
             else:
                 self.phase("distract")
                 yield from self.press(0, self.pos("side"), phases=False)
-                yield from self.move(0, self.w.homes[0], TRANSIT, close=False)  # and back to the start pose
+                yield from self.move(0, self.w.homes[0], TRANSIT, close=False, tol=HOME_TOL)  # and back to the start pose
 
     def observe(self):
         self.phase("observe")
@@ -147,7 +152,7 @@ class ScriptedExpert:
 
     def home(self, arm: int):
         self.phase("home")
-        yield from self.move(arm, self.w.homes[arm], TRANSIT, close=False)
+        yield from self.move(arm, self.w.homes[arm], TRANSIT, close=False, tol=HOME_TOL)
         yield from self.wait()
 
     def press(self, arm: int, pos, times: int = 1, reach: bool = True, phases: bool = True):

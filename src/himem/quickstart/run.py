@@ -242,7 +242,10 @@ class Pipeline:
         return sums
 
     def flow(self) -> None:
-        self.step("flow", lambda: (compute_cache(self.data, self.run / "flow", self.cfg.flow, progress=self.o.progress), None)[1])
+        # the DIS episodes are independent, so they spread over the run's worker processes (the cache is the same
+        # bytes with any count: tests/flow/test_cache.py); flow.workers above --workers still wins
+        cfg = replace(self.cfg.flow, workers=max(self.cfg.flow.workers, self.o.workers))
+        self.step("flow", lambda: (compute_cache(self.data, self.run / "flow", cfg, progress=self.o.progress), None)[1])
 
     def stage1(self) -> None:
         # lazy: torch; `himem quickstart --help` reads this module's defaults without it
