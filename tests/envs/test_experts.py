@@ -13,6 +13,7 @@ pytest.importorskip("gymnasium")
 
 from himem.envs import make_env
 from himem.envs.experts import FINE_TOL, GRIP_TOL, HOME_TOL, PHASE_NAMES, RELEASE_TOL, make_expert
+from himem.envs.memsuite import core
 from himem.envs.record import DEFAULT_NOISE, DEFAULT_NOISE_PROB, perturb_action
 
 pytestmark = pytest.mark.sim
@@ -80,11 +81,11 @@ def _departure_offsets(task: str, seeds: range) -> list[float]:
 
 
 def test_the_return_home_ends_within_home_tol_so_departures_are_seen_off_the_exact_pose():
-    """The return home ends once within HOME_TOL (9 mm), inside the world's 1 cm box that starts the delay, so some
-    noisy demonstrations leave home from a few millimetres off the start pose, where a learned policy stands. With
-    FINE_TOL (5 mm) the expert corrected to within 3.8 mm first (60 episodes), and a policy that stood 5-8 mm off never
-    saw a departure from there: it stayed until the time ran out."""
-    assert FINE_TOL < HOME_TOL < 0.01  # the world's home box is 1 cm per axis
+    """The return home ends once within HOME_TOL (1.5 cm), inside the world's 2 cm box that starts the delay, so some
+    noisy demonstrations leave home from millimetres off the start pose, where a learned policy stands. With FINE_TOL
+    (5 mm) the expert corrected to within 3.8 mm first (60 episodes), and a policy that stood 5-8 mm off never saw a
+    departure from there: it stayed until the time ran out."""
+    assert FINE_TOL < HOME_TOL < core.HOME_TOL  # the world's home box (per axis) starts the delay
     off = _departure_offsets("put_back_block", range(60))
     assert len(off) == 60 and max(off) <= HOME_TOL + 1e-6
     assert sum(o > FINE_TOL for o in off) >= 3, sorted(off)[-8:]

@@ -41,8 +41,8 @@ RELEASE_TOL = 0.015  # the descent before a release: done within 1.5 cm (a block
 #                  the noisy demonstrations released at most 0.71 cm off their target (90% within 0.30 cm), and a
 #                  learned policy that came down 1.1 cm off the mat never saw a release there: it held the block
 #                  until the time ran out (put_back_block)
-HOME_TOL = 0.009  # the return home: done within 9 mm (the world's "back at the start pose" box is 1 cm per axis, so
-#                  the delay still begins). At FINE_TOL the noisy demonstrations nearly always corrected to the exact
+HOME_TOL = 0.015  # the return home: done within 1.5 cm (the world's "back at the start pose" box is 2 cm per axis,
+#                  so the delay still begins). At FINE_TOL the noisy demonstrations nearly always corrected to the exact
 #                  start pose before the lamp turned green, and a learned policy that stood 5-8 mm off never saw a
 #                  departure from there: it stayed until the time ran out (put_back_block, seed 1 of the quickstart)
 
@@ -98,13 +98,17 @@ class ScriptedExpert:
         the offset target - position, never on the time spent in the primitive. Done once within ``tol`` (m); ``n``
         caps the steps. Undisturbed, every move ends exactly on its target (the last step covers the rest)."""
         target = quantize(target)
-        for _ in range(n):
+        steps = 0
+        while steps < n:
             off = target - self.w.arms[arm].pos
             dist = float(np.linalg.norm(off))
             if dist <= tol:
                 return
+            if self.w.hold_left > 0:  # a delay began on the way (the world's home box): the arms are frozen while
+                yield self.still()  # the lamp is red, so hold still and finish the move after it (not a step of n)
+                continue
+            steps += 1
             # equal steps of at most SPEED that land exactly: no intermediate point comes closer than SPEED / 2
-            # (so e.g. the world's 1 cm "back home" box is entered only by the final step)
             yield self._act(arm, off / np.ceil(dist / SPEED - 1e-6), close)
 
     def grip(self, arm: int, close: bool, n: int):
