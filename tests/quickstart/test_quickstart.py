@@ -254,6 +254,23 @@ def test_wall_time_of_a_killed_invocation_counts(tmp_path, monkeypatch):
     assert float((tmp_path / "q" / ".done" / "wall_seconds").read_text()) == 42.0
 
 
+def test_step_seconds_survive_a_resume(tmp_path, monkeypatch):
+    """A resumed run's step_seconds still hold the steps an earlier (killed) invocation finished."""
+    from himem.quickstart import run as qrun
+
+    clock = [1000.0]
+    monkeypatch.setattr(qrun.time, "time", lambda: clock[0])
+    p = qrun.Pipeline(QuickstartOptions(out=tmp_path / "q", preset="tiny"))
+    clock[0] += 30.0
+    p.step("a", lambda: clock.__setitem__(0, clock[0] + 7.0))  # 7 s, then the process is "killed"
+    p2 = qrun.Pipeline(QuickstartOptions(out=tmp_path / "q", preset="tiny"))
+    p2.step("a", lambda: 1 / 0)  # skipped
+    p2.step("b", lambda: clock.__setitem__(0, clock[0] + 5.0))
+    assert p2.step_seconds() == {"a": 7.0, "b": 5.0}
+    (tmp_path / "q" / ".done" / "step_seconds.json").write_text("{not json")
+    assert p2.step_seconds() == {"b": 5.0}  # a damaged record loses the earlier steps, not the run
+
+
 def test_each_invocation_records_the_code_that_ran(tmp_path, monkeypatch):
     """A run killed and resumed under another commit says which commit started it and which resumed it, and how
     many steps were done before each; the record is not mistaken for a step marker."""

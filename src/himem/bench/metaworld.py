@@ -187,27 +187,10 @@ def _pipeline_class():
         def eval_units(self, ckpts):
             return []
 
-        def step(self, name, fn):
-            res = super().step(name, fn)
-            self._save_seconds()
-            return res
-
         def record_step(self, name: str, result) -> None:
             """Mark a step another process ran as done (its seconds are in ``timings``)."""
             atomic_write_text(self.done / name, json.dumps(result, default=str))
             self.record_wall()
-            self._save_seconds()
-
-        def _save_seconds(self) -> None:
-            f = self.done / "step_seconds.json"
-            old = json.loads(f.read_text()) if f.exists() else {}
-            old.update(self.timings)
-            atomic_write_text(f, json.dumps(old, indent=2))
-
-        def step_seconds(self) -> dict[str, float]:
-            """Every finished step's seconds, this invocation's and earlier ones' (a resumed run keeps them)."""
-            self._save_seconds()
-            return json.loads((self.done / "step_seconds.json").read_text())
 
     return MetaWorldPipeline
 

@@ -190,8 +190,24 @@ class Pipeline:
         return self._wall_base + time.time() - self._t0
 
     def record_wall(self) -> None:
-        if mp_parent_process() is None:  # the main process only (evaluation workers build a Pipeline too)
+        """After every finished step (main process only: evaluation workers build a Pipeline too): the run's wall time
+        in ``.done/wall_seconds`` and every finished step's seconds in ``.done/step_seconds.json``."""
+        if mp_parent_process() is None:
             atomic_write_text(self._wall_file, str(self.wall_seconds()))
+            self._save_seconds()
+
+    def _save_seconds(self) -> None:
+        f = self.done / "step_seconds.json"
+        try:
+            old = json.loads(f.read_text()) if f.exists() else {}
+        except ValueError:
+            old = {}  # a damaged record: this invocation's steps are still written
+        atomic_write_text(f, json.dumps({**old, **self.timings}, indent=2))
+
+    def step_seconds(self) -> dict[str, float]:
+        """Every finished step's seconds, this invocation's and earlier ones' (a resumed run keeps them)."""
+        self._save_seconds()
+        return json.loads((self.done / "step_seconds.json").read_text())
 
     def _record_invocation(self) -> None:
         """Append this invocation's code version to ``.done/invocations.json`` (the main process only): a run that
@@ -532,7 +548,7 @@ def _run_one(opts: QuickstartOptions) -> tuple[Path, dict[str, Any], dict[str, l
     wall = p.wall_seconds()
     results: dict[str, Any] = {"tasks": {}, "wall_seconds": wall, "config": to_dict(p.cfg),
                                "quickstart": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(opts).items()},
-                               "step_seconds": p.timings, "machine": numerics_info(), "invocations": p.invocations()}
+                               "step_seconds": p.step_seconds(), "machine": numerics_info(), "invocations": p.invocations()}
     media: dict[str, list[str]] = {"Rollout videos": [], "Memory-write timelines": [], "Skill segmentation": []}
     demos_in_store = EpisodeStore(p.data).task_counts()  # what was trained on (a resumed run keeps its old store)
     for task, per in evals.items():
