@@ -19,28 +19,54 @@ from himem.envs.record import DEFAULT_NOISE, DEFAULT_NOISE_PROB, perturb_action
 pytestmark = pytest.mark.sim
 
 
-def _first_event_offsets(task: str, phase: str, target, seeds: range) -> list[float]:
-    """Noisy rollouts (collection noise) up to the expert's first action of ``phase``; the arm's xy distance (m) to
-    the object ``target(world)`` at that step."""
+def _noisy_rollouts(task: str, seeds: range, measure, what: str) -> list[float]:
+    """Noisy rollouts of the expert (collection noise, none while the lamp is red): per seed, the first value that
+    ``measure(expert, world, state)`` returns for an action about to be taken (``state``: a dict kept over the
+    episode), which ends that rollout; ``what`` names the event in the error if an episode ends first."""
     env = make_env(task, image_size=24, render=False, delay=2)
-    k = PHASE_NAMES.index(phase)
     out = []
     for seed in seeds:
         obs, _ = env.reset(seed=seed)
         ex = make_expert(env)
         ex.reset(seed)
         rng = np.random.default_rng(seed)
-        goal = ex.pos(target(env.world))[:2]
+        state: dict = {}
         for _ in range(env.max_steps):
             a = ex.select_action(obs)
-            if ex.phases[-1] == k:
-                out.append(float(np.linalg.norm(env.world.arms[0].pos[:2] - goal)))
+            value = measure(ex, env.world, state)
+            if value is not None:
+                out.append(float(value))
                 break
             held = env.world.hold_left > 0
             obs, _, term, trunc, _ = env.step(a if held else perturb_action(a, rng, DEFAULT_NOISE, DEFAULT_NOISE_PROB))
-            assert not (term or trunc), f"{task} seed {seed}: ended before the first {phase}"
+            assert not (term or trunc), f"{task} seed {seed}: ended before {what}"
     env.close()
     return out
+
+
+def _first_event_offsets(task: str, phase: str, target, seeds: range) -> list[float]:
+    """At the expert's first action of ``phase``: the arm's xy distance (m) to the object ``target(world)``."""
+    k = PHASE_NAMES.index(phase)
+
+    def measure(ex, w, state):
+        goal = state.setdefault("goal", ex.pos(target(w))[:2])  # where the object is at the start
+        return np.linalg.norm(w.arms[0].pos[:2] - goal) if ex.phases[-1] == k else None
+
+    return _noisy_rollouts(task, seeds, measure, f"the first {phase}")
+
+
+def _departure_offsets(task: str, seeds: range) -> list[float]:
+    """At the expert's first action after the return home and the delay that follows it (the departure to the next
+    phase): the arm's distance (m) to its start pose."""
+    home, wait = PHASE_NAMES.index("home"), PHASE_NAMES.index("wait")
+
+    def measure(ex, w, state):
+        if state.get("went_home") and ex.phases[-1] not in (home, wait):
+            return np.linalg.norm(w.arms[0].pos - w.homes[0])
+        state["went_home"] = state.get("went_home") or ex.phases[-1] == home
+        return None
+
+    return _noisy_rollouts(task, seeds, measure, "the departure after the return home")
 
 
 def test_release_tolerance_wider_than_grasp():
@@ -52,32 +78,6 @@ def test_release_tolerance_wider_than_grasp():
     assert sum(o > GRIP_TOL for o in rel) >= 2, sorted(rel)[-5:]  # with GRIP_TOL for releases: none (max 0.71 cm)
     grasp = _first_event_offsets("pick_place", "grasp", lambda w: f"block{w.s.target}", range(20))
     assert max(grasp) <= GRIP_TOL + 1e-6
-
-
-def _departure_offsets(task: str, seeds: range) -> list[float]:
-    """Noisy rollouts (collection noise): where the arm is (m from its start pose) at the expert's first action after
-    the return home and the delay that follows it (the departure to the next phase)."""
-    env = make_env(task, image_size=24, render=False, delay=2)
-    home = PHASE_NAMES.index("home")
-    out = []
-    for seed in seeds:
-        obs, _ = env.reset(seed=seed)
-        ex = make_expert(env)
-        ex.reset(seed)
-        rng = np.random.default_rng(seed)
-        went_home = False
-        for _ in range(env.max_steps):
-            a = ex.select_action(obs)
-            w = env.world
-            if went_home and ex.phases[-1] not in (home, PHASE_NAMES.index("wait")):
-                out.append(float(np.linalg.norm(w.arms[0].pos - w.homes[0])))
-                break
-            went_home = went_home or ex.phases[-1] == home
-            held = w.hold_left > 0
-            obs, _, term, trunc, _ = env.step(a if held else perturb_action(a, rng, DEFAULT_NOISE, DEFAULT_NOISE_PROB))
-            assert not (term or trunc), f"{task} seed {seed}: ended before the departure after the return home"
-    env.close()
-    return out
 
 
 def test_the_return_home_ends_within_home_tol_so_departures_are_seen_off_the_exact_pose():
