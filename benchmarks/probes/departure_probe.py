@@ -25,6 +25,7 @@ import json
 
 import numpy as np
 import torch
+from release_probe import _query, _rerender  # a sibling script (benchmarks/probes/ is sys.path[0])
 
 from himem.envs import make_env
 from himem.envs.experts import make_expert
@@ -33,16 +34,6 @@ from himem.policies.himem_policy import HiMemPolicy
 
 TASK = "put_back_block"
 MOVES = 0.01  # |a_xyz| above this (m a step) counts as leaving; the expert leaves at 0.05
-
-
-def _query(pol: HiMemPolicy, state, obs) -> np.ndarray:
-    """The policy's first action for ``obs`` from a copy of memory ``state`` (the policy's own state is left as it was)."""
-    keep = pol.state
-    pol.state = copy.deepcopy(state)
-    try:
-        return pol._model_step(obs)[0]
-    finally:
-        pol.state = keep
 
 
 def _lamp_red(obs: dict) -> dict:
@@ -106,8 +97,7 @@ def closed_loop_probe(pol: HiMemPolicy, env, episodes: int) -> dict:
                        "lamp_red": _motion(_query(pol, st, _lamp_red(obs)))}
                 keep = arm.pos.copy()
                 arm.pos[:] = w.homes[0]
-                u._sync()
-                row["arm_at_home"] = _motion(_query(pol, st, u._obs()))
+                row["arm_at_home"] = _motion(_query(pol, st, _rerender(env)))
                 arm.pos[:] = keep
                 u._sync()
                 rows.append(row)

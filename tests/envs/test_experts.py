@@ -82,9 +82,8 @@ def test_release_tolerance_wider_than_grasp():
 
 def test_the_return_home_ends_within_home_tol_so_departures_are_seen_off_the_exact_pose():
     """The return home ends once within HOME_TOL (1.5 cm), inside the world's 2 cm box that starts the delay, so some
-    noisy demonstrations leave home from millimetres off the start pose, where a learned policy stands. With FINE_TOL
-    (5 mm) the expert corrected to within 3.8 mm first (60 episodes), and a policy that stood 5-8 mm off never saw a
-    departure from there: it stayed until the time ran out."""
+    noisy demonstrations leave home from millimetres off the start pose, where a learned policy stands (with FINE_TOL
+    for the return every departure began within 3.8 mm of it)."""
     assert FINE_TOL < HOME_TOL < core.HOME_TOL  # the world's home box (per axis) starts the delay
     off = _departure_offsets("put_back_block", range(60))
     assert len(off) == 60 and max(off) <= HOME_TOL + 1e-6

@@ -266,8 +266,8 @@ def himem_train_seconds(q: Quickstart, override: float | None) -> dict[str, Any]
         return {"seconds": float(override), "source": "--train-seconds", "stages": q.train_seconds}
     missing = [k for k in TRAIN_STAGES if k not in q.train_seconds]
     if missing:
-        raise ConfigError(f"{q.dir / 'results.json'}: step_seconds has no {', '.join(missing)} (a quickstart resumed after "
-                          f"those steps, before step times were kept across invocations, recorded only its own); pass himem's training wall time as "
+        raise ConfigError(f"{q.dir / 'results.json'}: step_seconds has no {', '.join(missing)} (the results.json of a "
+                          f"resumed run from an older himem times only its last invocation's steps); pass himem's training wall time as "
                           f"--train-seconds S (the sum of {' + '.join(TRAIN_STAGES)})")
     return {"seconds": float(sum(q.train_seconds[k] for k in TRAIN_STAGES)), "source": f"{q.dir}/results.json step_seconds: "
             + " + ".join(TRAIN_STAGES), "stages": dict(q.train_seconds)}

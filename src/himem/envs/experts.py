@@ -41,10 +41,10 @@ RELEASE_TOL = 0.015  # the descent before a release: done within 1.5 cm (a block
 #                  the noisy demonstrations released at most 0.71 cm off their target (90% within 0.30 cm), and a
 #                  learned policy that came down 1.1 cm off the mat never saw a release there: it held the block
 #                  until the time ran out (put_back_block)
-HOME_TOL = 0.015  # the return home: done within 1.5 cm (the world's "back at the start pose" box is 2 cm per axis,
-#                  so the delay still begins). At FINE_TOL the noisy demonstrations nearly always corrected to the exact
-#                  start pose before the lamp turned green, and a learned policy that stood 5-8 mm off never saw a
-#                  departure from there: it stayed until the time ran out (put_back_block, seed 1 of the quickstart)
+HOME_TOL = 0.015  # the return home: done within 1.5 cm, inside the world's "back at the start pose" box (2 cm per
+#                  axis), so the delay still begins there, and noisy demonstrations leave home after it from up to 1.5 cm
+#                  off the start pose, where a learned policy stands (one that only saw departures from the exact pose
+#                  stays there until the time runs out)
 
 
 class ScriptedExpert:

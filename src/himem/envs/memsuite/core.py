@@ -44,8 +44,8 @@ WORKSPACE_LO = np.array([-0.34, -0.26, 0.005])
 WORKSPACE_HI = np.array([0.34, 0.3, 0.32])
 GRASP_XY, GRASP_Z = 0.022, 0.03
 PRESS_Z, REARM_Z = 0.028, 0.05  # fingertip height that presses a button / re-arms it
-HOME_TOL = 0.02  # per axis: "back at the start pose" (the delay after a return home begins inside this box). At 1 cm
-#                a learned policy that came home 1-1.7 cm off on one axis (32 px frames) never started the delay
+HOME_TOL = 0.02  # per axis: "back at the start pose" (the delay after a return home begins inside this box); wide
+#                enough for where a learned policy at 32 px comes home (1-1.7 cm off on an axis is common)
 GRASPABLE = ("block", "cup")
 _CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.;:'-!?()"
 
