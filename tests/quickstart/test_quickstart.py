@@ -97,8 +97,8 @@ def test_options_validate():
     with pytest.raises(ConfigError, match=">= 2 demonstrations"):
         QuickstartOptions(out="x", task_episodes={"pick_place": 1})
     o = QuickstartOptions(out="x", episodes=50, task_episodes={"pick_place": 800})
-    assert o.episodes_of("pick_place") == 800 and o.episodes_of("put_back_block") == 50
-    assert o.episodes_of("observe_and_pick_up") == 150  # the default scale (DEFAULT_TASK_SCALE)
+    assert o.episodes_of("pick_place") == 800 and o.episodes_of("press_button") == 50
+    assert o.episodes_of("observe_and_pick_up") == 150 and o.episodes_of("put_back_block") == 100  # DEFAULT_TASK_SCALE
     assert QuickstartOptions(out="x", task_episodes={"observe_and_pick_up": 40}).episodes_of("observe_and_pick_up") == 40
     assert QuickstartOptions(out="x", task_scale={}).episodes_of("observe_and_pick_up") == 200  # {} = episodes everywhere
     assert QuickstartOptions(out="x", episodes=2, task_scale={"pick_place": 0.1}).episodes_of("pick_place") == 2
