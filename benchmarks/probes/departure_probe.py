@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from release_probe import _query, _rerender  # a sibling script (benchmarks/probes/ is sys.path[0])
 
+from himem.data.store import atomic_write_text
 from himem.envs import make_env
 from himem.envs.experts import make_expert
 from himem.eval.rollout import EVAL_SEED_START
@@ -140,8 +141,7 @@ def main() -> None:
             print(f"| {name} | {s['episodes']} | {s['from_home_mm']:.1f} | {s['policy']:.3f} | {s['empty_bank']:.3f} | "
                   f"{s['lamp_red']:.3f} | {s['arm_at_home']:.3f} |")
     if a.out:
-        with open(a.out, "w") as f:
-            json.dump({"policy": a.policy, "expert": ex, "closed_loop": cl}, f, indent=2)
+        atomic_write_text(a.out, json.dumps({"policy": a.policy, "expert": ex, "closed_loop": cl}, indent=2))
 
 
 if __name__ == "__main__":

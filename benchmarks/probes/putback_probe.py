@@ -19,6 +19,7 @@ import json
 import numpy as np
 import torch
 
+from himem.data.store import atomic_write_text
 from himem.envs import make_env
 from himem.policies.himem_policy import HiMemPolicy
 
@@ -64,8 +65,7 @@ def main() -> None:
         print(f"put back after the press: {len(put)}; landing x on spot x: slope {slope:.2f}, intercept {icpt * 100:+.1f} cm; "
               f"mean dx by spot {summary['mean_dx_cm_by_spot']}; mean dy {summary['mean_dy_cm']:+.1f} cm")
     if a.out:
-        with open(a.out, "w") as f:
-            json.dump({"policy": a.policy, "episodes": rows, "summary": summary}, f, indent=2)
+        atomic_write_text(a.out, json.dumps({"policy": a.policy, "episodes": rows, "summary": summary}, indent=2))
 
 
 if __name__ == "__main__":

@@ -39,9 +39,9 @@ DEFAULT_VARIANTS = ("himem", "no_memory")
 # Demonstrations per task as a multiple of QuickstartOptions.episodes. observe_and_pick_up's choice ("the block that
 # matches the one shown on the pedestal") is learned from its layouts, and the grounding warmup overfits the layouts
 # of 200 demonstrations (it fits its training frames, not held-out ones), so that task collects three times as many.
-# put_back_block's return to its spot must land within 2 cm of a spot the memory names among three identical ones,
-# about one pixel of a 32 px frame; with 200 demonstrations a training seed can land 2 cm off one spot in half its
-# episodes, so that task collects twice as many (docs/stage3.md "Where the cpu and quickstart settings come from").
+# put_back_block's return must land within 2 cm (about one pixel of a 32 px frame) of the spot the memory names among
+# three identical ones, and that precision needs more demonstrations than the other tasks, so it collects twice as
+# many (what each count measured: docs/stage3.md "Where the cpu and quickstart settings come from").
 DEFAULT_TASK_SCALE: dict[str, float] = {"observe_and_pick_up": 3.0, "put_back_block": 2.0}
 
 
