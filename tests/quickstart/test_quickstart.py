@@ -158,6 +158,9 @@ def test_tiny_quickstart_end_to_end_and_resume(tmp_path):
     assert "| observe_and_pick_up | M1 |" in text and (tmp_path / "qs" / "plots" / "success.png").exists()
     assert list((tmp_path / "qs" / "videos").rglob("*.mp4"))
     assert (tmp_path / "qs" / "run_no_stage2" / "stage3").exists() and (tmp_path / "qs" / "run" / "stage3_no_memory").exists()
+    # Stage I's held-out metrics, written by an evaluation unit after Stage I (stage1.write_val_metrics)
+    assert (tmp_path / "qs" / ".done" / "stage1_metrics").exists()
+    assert json.loads((tmp_path / "qs" / "run" / "stage1" / "val_metrics.json").read_text())["val_transitions"] > 0
     # a second invocation resumes: every step is skipped, the results are the same
     run_quickstart(opts)
     again = json.loads((tmp_path / "qs" / "results.json").read_text())

@@ -40,6 +40,24 @@ def test_training_refuses_a_missing_or_stale_flow_cache(setup):
         stage1.train(cfg, run, progress=False)
 
 
+def test_val_metrics_written_later_equal_those_written_at_the_end_of_training(setup):
+    """``write_val_metrics`` (the quickstart runs it beside Stage III) gives the file ``train`` writes at its end."""
+    store, cfg, run = setup
+    compute_cache(store, run / "flow", cfg.flow, progress=False)
+    stage1.train(cfg, run, progress=False)
+    at_end = json.loads((run / "stage1" / "val_metrics.json").read_text())
+    (run / "stage1" / "val_metrics.json").unlink()
+    stage1.train(apply_overrides(cfg, ["train1.steps=3"]), run, resume=True, progress=False, evaluate_after=False)
+    assert not (run / "stage1" / "val_metrics.json").exists()
+    later = run / "later"
+    compute_cache(store, later / "flow", cfg.flow, progress=False)
+    stage1.train(cfg, later, progress=False, evaluate_after=False)
+    assert not (later / "stage1" / "val_metrics.json").exists()
+    assert stage1.write_val_metrics(cfg, later) == later / "stage1" / "val_metrics.json"
+    assert json.loads((later / "stage1" / "val_metrics.json").read_text()) == at_end
+    assert at_end["val_transitions"] == 9
+
+
 def test_mixed_store_trains_resumes_and_extracts(setup):
     store, cfg, run = setup
     compute_cache(store, run / "flow", cfg.flow, progress=False)

@@ -498,6 +498,7 @@ def run(opts: LiberoOptions) -> Path:
     p.stage1()
     p.stage2()
     ckpts = p.stage3()
+    p.run_units(p.eval_units(ckpts))  # Stage I's held-out metrics, unless a free worker ran them beside Stage III
 
     # ---- evaluation: the expert in its env; each variant served from here, its client in the env ---------------------
     evaluated = functools.partial(_finished, p, opts)

@@ -31,7 +31,7 @@ from himem.envclients.metaworld import MT10
 from himem.errors import ConfigError, DataError
 from himem.eval.rollout import wilson_interval
 from himem.policies.himem_policy import HiMemPolicy
-from himem.quickstart.run import Pipeline, QuickstartOptions
+from himem.quickstart.run import STAGE1_METRICS_UNIT, Pipeline, QuickstartOptions
 from himem.serve.server import PolicyServer
 from himem.workers import watch_parent
 
@@ -150,6 +150,7 @@ def run(opts: MetaWorldOptions) -> Path:
     p.stage1()
     p.stage2()
     ckpts = p.stage3()
+    p.run_units(p.eval_units(ckpts))  # Stage I's held-out metrics, unless a free worker ran them beside Stage III
 
     # ---- evaluation: the experts in their env; each variant served from here, its client in the env ------------------
     tasks = ",".join(opts.tasks)
@@ -182,10 +183,11 @@ def run(opts: MetaWorldOptions) -> Path:
 
 def _pipeline_class():
     class MetaWorldPipeline(Pipeline):
-        """The quickstart's stages; its evaluation units (the built-in suite's) are replaced by the served MT10 runs."""
+        """The quickstart's stages; its evaluation units (the built-in suite's) are replaced by the served MT10 runs,
+        but for Stage I's held-out metrics."""
 
         def eval_units(self, ckpts):
-            return []
+            return [STAGE1_METRICS_UNIT]
 
         def record_step(self, name: str, result) -> None:
             """Mark a step another process ran as done (its seconds are in ``timings``)."""

@@ -161,9 +161,12 @@ class WindowDataset(Dataset):
             item[C.OBS_IMAGES] = images_to_tensor(views, self.cameras, self.S)  # (L, V, 3, S, S), as at inference
         for key, src in self.sources.items():
             rows = np.asarray(src.read(i, s, e))
+            r = min(rows.shape[0], L)
             m = np.zeros(L, bool)
-            m[: min(rows.shape[0], L)] = True
-            item[key] = torch.from_numpy(_pad_rows(rows.astype(np.float32), L, "zero"))
+            m[:r] = True
+            padded = np.zeros((L, *rows.shape[1:]), np.float32)  # zero rows past the source's; converted as copied
+            padded[:r] = rows[:r]
+            item[key] = torch.from_numpy(padded)
             item[C.mask_key(key)] = torch.from_numpy(m)
         return item
 

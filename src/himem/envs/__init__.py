@@ -15,6 +15,9 @@ import os
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first mujoco import (osmesa is the fallback)
+# Mesa's llvmpipe renders in the calling thread: its worker threads (one per core by default) cost more than they
+# save on the suite's 32-64 px frames, mostly in the read-back (the pixels are the same bytes). Set before EGL starts.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 from himem._optional import require
 from himem.envs.memsuite.tasks import _TASKS, get_task, task_names

@@ -120,6 +120,8 @@ RESUME_EXEMPT_SUFFIXES = (".threads", ".workers", ".num_workers", ".device", ".s
 # (bench/metaworld.py, bench/libero.py) and the invocations' record
 INVOCATIONS = "invocations.json"
 RUN_FILES = ("experiment.json", "wall_seconds", "step_seconds.json", INVOCATIONS)
+# Stage I's held-out metrics as an evaluation unit (marker, kind, task, variant, checkpoint): Pipeline.eval_units
+STAGE1_METRICS_UNIT = ("stage1_metrics", "stage1_metrics", "", "", "")
 
 
 def _resume_exempt(key: str) -> bool:
@@ -269,7 +271,10 @@ class Pipeline:
         # lazy: torch; `himem quickstart --help` reads this module's defaults without it
         from himem.stages import stage1
 
-        self.step("stage1", lambda: str(stage1.train(self.cfg, self.run, resume=True, progress=self.o.progress)))
+        # Stage I's held-out metrics are a diagnostic nothing downstream reads: they run later, as the evaluation unit
+        # "stage1_metrics", on the core that idles at the end of Stage III (eval_units)
+        self.step("stage1", lambda: str(stage1.train(self.cfg, self.run, resume=True, progress=self.o.progress,
+                                                     evaluate_after=False)))
         self.step("extract_latents", lambda: str(stage1.extract_latents(self.cfg, self.run, progress=self.o.progress)))
 
     def stage2(self) -> None:
@@ -333,7 +338,7 @@ class Pipeline:
         if self.o.cue_swap_layouts:
             units += [(f"cue_swap_{t}__{v}", "cue_swap", t, v, ck) for t in self.o.tasks
                       if TASKS[t]["memory"] != "markov" for v, ck in ckpts.items()]
-        return units
+        return units + [STAGE1_METRICS_UNIT]
 
     def _result_path(self, kind: str, task: str, variant: str) -> Path:
         return self.out / "eval" / f"{'' if kind == 'eval' else 'cue_swap_'}{task}__{variant}.json"
@@ -343,6 +348,11 @@ class Pipeline:
         from himem.eval.cue_swap import cue_swap
 
         name, kind, task, v, ck = unit
+        if kind == "stage1_metrics":
+            from himem.stages import stage1  # lazy: torch
+
+            self.step(name, lambda: str(stage1.write_val_metrics(self.cfg, self.run)))
+            return
         path = self._result_path(kind, task, v)
 
         def run():

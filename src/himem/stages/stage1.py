@@ -70,11 +70,13 @@ RESUME_RULES = ResumeRules(compare=("data", "flow", "tokenizer"), train_key="tra
 
 
 def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progress: bool = True, stop_at: int | None = None,
-          allow_changes: bool = False) -> Path:
+          allow_changes: bool = False, evaluate_after: bool = True) -> Path:
     """Train the tokenizer into RUN/stage1; returns the final checkpoint directory.
 
     ``resume`` refuses a checkpoint whose config or data differ from this run's unless ``allow_changes``; a
-    resumed run keeps the checkpoint's normalisation stats and train/val split.
+    resumed run keeps the checkpoint's normalisation stats and train/val split. ``evaluate_after``: write
+    RUN/stage1/val_metrics.json once training has finished (False: leave it to ``write_val_metrics``, which the
+    quickstart runs on a core that would otherwise idle).
     """
     run = Path(run)
     store = require_store(cfg)
@@ -94,11 +96,31 @@ def train(cfg: HiMemConfig, run: str | os.PathLike, resume: bool = False, progre
                       extra_artifacts=lambda: {FLOW_DECODER_ARTIFACT: model.flow_decoder.state_dict()},
                       progress=progress, desc="stage1", inputs=inputs, resume_rules=RESUME_RULES)
     ckpt = trainer.fit(resume=point or False, stop_at=stop_at)
-    if val_eps and (stop_at is None or trainer.step >= cfg.train1.steps):
+    if evaluate_after and val_eps and (stop_at is None or trainer.step >= cfg.train1.steps):
         val = _dataset(store, cfg.data.cameras, cfg.data.image_size, stats, val_eps, flow_src, cfg.data.in_memory)
         metrics = evaluate(trainer.module.to("cpu").eval(), ds, val)
         atomic_write_text(run / "stage1" / "val_metrics.json", json.dumps(metrics, indent=2))
     return ckpt
+
+
+def write_val_metrics(cfg: HiMemConfig, run: str | os.PathLike) -> Path | None:
+    """RUN/stage1/val_metrics.json from the newest Stage I checkpoint, as ``train`` writes it at the end: the same
+    episodes (the checkpoint's train/val split), normalisation stats and flow cache. None when nothing is held out."""
+    run = Path(run)
+    store = require_store(cfg)
+    model, cfg_dict, ckpt = load_tokenizer(run / "stage1")
+    inputs = cfg_dict["_stage1_inputs"]
+    if not inputs["val_episodes"]:
+        return None
+    tdata = from_dict(DataConfig, cfg_dict["data"], "data")
+    check_cache(run / "flow", store, from_dict(FlowConfig, cfg_dict["flow"], "flow"), flow_refresh_command(cfg, run))
+    flow_src = FlowSource(run / "flow", cameras=tdata.cameras, in_memory=tdata.in_memory)
+    stats = json.loads((ckpt / "norm_stats.json").read_text())
+    sets = [_dataset(store, tdata.cameras, tdata.image_size, stats, inputs[k], flow_src, tdata.in_memory)
+            for k in ("train_episodes", "val_episodes")]
+    out = run / "stage1" / "val_metrics.json"
+    atomic_write_text(out, json.dumps(evaluate(model, *sets), indent=2))
+    return out
 
 
 # ---- evaluation ------------------------------------------------------------------------------

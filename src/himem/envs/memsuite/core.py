@@ -23,6 +23,7 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "0")  # llvmpipe in the calling thread (see himem.envs)
 
 from dataclasses import dataclass, field
 from types import SimpleNamespace
