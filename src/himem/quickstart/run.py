@@ -272,7 +272,7 @@ class Pipeline:
         from himem.stages import stage1
 
         # Stage I's held-out metrics are a diagnostic nothing downstream reads: they run later, as the evaluation unit
-        # "stage1_metrics", on the core that idles at the end of Stage III (eval_units)
+        # "stage1_metrics", on the worker that the first Stage III variant to finish frees (eval_units)
         self.step("stage1", lambda: str(stage1.train(self.cfg, self.run, resume=True, progress=self.o.progress,
                                                      evaluate_after=False)))
         self.step("extract_latents", lambda: str(stage1.extract_latents(self.cfg, self.run, progress=self.o.progress)))
@@ -334,11 +334,13 @@ class Pipeline:
         # lazy: the suite needs the sim extra; `himem bench metaworld` builds a Pipeline without it
         from himem.envs import TASKS
 
-        units = [(f"eval_{t}__{v}", "eval", t, v, ck) for t in self.o.tasks for v, ck in ckpts.items()]
+        # Stage I's metrics first: on the worker freed beside Stage III the longest unit goes early, so the one still
+        # running when the last variant ends (and the evaluation after it waits for) is a short one
+        units = [STAGE1_METRICS_UNIT] + [(f"eval_{t}__{v}", "eval", t, v, ck) for t in self.o.tasks for v, ck in ckpts.items()]
         if self.o.cue_swap_layouts:
             units += [(f"cue_swap_{t}__{v}", "cue_swap", t, v, ck) for t in self.o.tasks
                       if TASKS[t]["memory"] != "markov" for v, ck in ckpts.items()]
-        return units + [STAGE1_METRICS_UNIT]
+        return units
 
     def _result_path(self, kind: str, task: str, variant: str) -> Path:
         return self.out / "eval" / f"{'' if kind == 'eval' else 'cue_swap_'}{task}__{variant}.json"
