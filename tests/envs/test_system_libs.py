@@ -6,6 +6,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 from himem.envs import RENDER_APT_PACKAGES
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -41,3 +43,37 @@ def test_documented_apt_packages_agree():
     for p in RENDER_APT_PACKAGES:
         assert p in make, f"Makefile APT_PACKAGES lacks {p}"
     assert " ".join(make) in readme, "the README's apt-get line should list the Makefile's APT_PACKAGES"
+
+
+_FRAMES = textwrap.dedent("""
+    import hashlib, os, sys
+    import numpy as np
+    from himem.envs import make_env
+    h = hashlib.sha1()
+    for task in ("put_back_block", "press_button"):
+        env = make_env(task, image_size=32)
+        obs, _ = env.reset(seed=3)
+        rng = np.random.default_rng(3)
+        for _ in range(15):
+            for c in sorted(obs["images"]):
+                h.update(np.ascontiguousarray(obs["images"][c]).tobytes())
+            obs, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+    print(os.environ.get("LP_NUM_THREADS"), h.hexdigest())
+""")
+
+
+@pytest.mark.sim
+def test_llvmpipe_renders_in_the_calling_thread_by_default_with_the_same_pixels():
+    """himem.envs sets LP_NUM_THREADS=0 unless the caller set it (llvmpipe's worker threads cost more than they save on
+    the suite's small frames); the frames are the same bytes with Mesa's threads."""
+    import os
+
+    def run(lp):
+        env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"} | ({} if lp is None else {"LP_NUM_THREADS": lp})
+        out = subprocess.run([sys.executable, "-c", _FRAMES], check=False, capture_output=True, text=True, env=env, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return out.stdout.split()
+
+    default, threaded = run(None), run("2")
+    assert default[0] == "0" and threaded[0] == "2"
+    assert default[1] == threaded[1]
