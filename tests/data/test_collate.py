@@ -4,7 +4,7 @@ from torch.utils.data import default_collate
 
 from himem import constants as C
 from himem.data.collate import trim_collate
-from himem.data.sampler import pad_item
+from himem.data.sampler import EDGE_PADDED
 
 
 def _item(rng, rows: int, valid: int) -> dict:
@@ -19,6 +19,21 @@ def _item(rng, rows: int, valid: int) -> dict:
         C.EPISODE_INDEX: torch.tensor(int(rng.integers(100))),
         C.OBS_INSTRUCTION: f"task {rows}",
     }
+
+
+def pad_item(item: dict, L: int) -> dict:
+    """An item padded to L rows as ``WindowDataset.__getitem__`` pads a window: ``EDGE_PADDED`` keys repeat their last
+    row, every other (rows, ...) tensor gets zeros; scalars and strings are kept."""
+    n = item[C.IN_EPISODE_MASK].shape[0]
+    if n >= L:
+        return item
+    out = dict(item)
+    for key, v in item.items():
+        if not torch.is_tensor(v) or v.ndim == 0 or v.shape[0] != n:
+            continue
+        pad = v[-1:].expand(L - n, *v.shape[1:]) if key in EDGE_PADDED else v.new_zeros((L - n, *v.shape[1:]))
+        out[key] = torch.cat([v, pad], 0)
+    return out
 
 
 def _reference(items: list[dict], chunk: int) -> dict:

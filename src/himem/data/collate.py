@@ -13,7 +13,7 @@ def trim_collate(chunk: int) -> Callable[[list[dict]], dict]:
     """Stack items into a batch cut after its last valid step + chunk - 1 (every (B, L, ...) tensor).
 
     Items are padded to the longest episode of the store, or (``WindowDataset(tail=chunk - 1)``) end where this cut
-    would end them and are padded here to the batch's longest (as ``pad_item`` pads: the same rows); a batch of short
+    would end them and are padded here to the batch's longest (the rows ``WindowDataset`` would pad); a batch of short
     episodes (length-grouped batches, ``train3.group_by_length``) then costs its own length. Every valid step stays a
     decision step with all its chunk targets, and padded steps are masked out of every loss and never written to memory
     (causal model), so the loss is the same as on the untrimmed batch (tested).
@@ -44,7 +44,7 @@ def trim_collate(chunk: int) -> Callable[[list[dict]], dict]:
             for j, (it, n) in enumerate(zip(items, rows)):
                 v, r = it[k], min(n, keep)
                 t[j, :r] = v[:r]
-                if r < keep:  # pad_item's rows: the last row again for observations and the timestep, else zeros
+                if r < keep:  # the last row again for observations and the timestep, else zeros
                     t[j, r:] = v[-1] if k in EDGE_PADDED else 0
             out[k] = t
         return out

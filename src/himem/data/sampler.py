@@ -63,7 +63,7 @@ class WindowDataset(Dataset):
 
         ``tail``: None = every item has L rows. An int t = an item ends t rows after its last valid step (at most L
         rows): the rows a batch trimmed to its longest item keeps (``himem.data.collate.trim_collate`` pads the shorter
-        items back with ``pad_item``), so whole-episode items of short episodes are not padded to the store's longest
+        items back, ``EDGE_PADDED`` keys with their last row), so whole-episode items of short episodes are not padded to the store's longest
         one and converted to floats only to be cut off again."""
         if length < 1:
             raise DataError(f"WindowDataset: length must be >= 1, got {length}")
@@ -174,24 +174,6 @@ class WindowDataset(Dataset):
 # the rows an item gains when padded: a copy of its last row (observations, and the timestep, which stays at the
 # episode's last step), zeros for everything else (actions, targets, masks)
 EDGE_PADDED = (C.OBS_PROPRIO, C.OBS_IMAGES, C.TIMESTEP)
-
-
-def pad_item(item: dict[str, Any], L: int) -> dict[str, Any]:
-    """An item of ``WindowDataset(tail=...)`` padded to L rows as ``__getitem__`` pads a window: ``EDGE_PADDED`` keys
-    repeat their last row, every other (rows, ...) tensor gets zeros; scalars and strings are kept."""
-    n = item[C.IN_EPISODE_MASK].shape[0]
-    if n >= L:
-        return item
-    out = dict(item)
-    for key, v in item.items():
-        if not torch.is_tensor(v) or v.ndim == 0 or v.shape[0] != n:
-            continue
-        if key in EDGE_PADDED:
-            pad = v[-1:].expand(L - n, *v.shape[1:])
-        else:
-            pad = v.new_zeros((L - n, *v.shape[1:]))
-        out[key] = torch.cat([v, pad], 0)
-    return out
 
 
 class EpochBatches:

@@ -52,6 +52,19 @@ def _dataset(store, cameras, image_size, stats, episodes, flow_src, in_memory=Tr
     return ds
 
 
+def _from_checkpoint(cfg: HiMemConfig, run: Path, store, flow_in_memory: bool | None = None):
+    """What the newest Stage I checkpoint was trained on: (tokenizer, its config dict, checkpoint dir, its DataConfig,
+    the run's FlowSource checked fresh against its flow config, its normalisation stats). ``flow_in_memory``: None
+    holds the flow in RAM as the checkpoint's ``data.in_memory`` says."""
+    model, cfg_dict, ckpt = load_tokenizer(run / "stage1")
+    tdata = from_dict(DataConfig, cfg_dict["data"], "data")
+    check_cache(run / "flow", store, from_dict(FlowConfig, cfg_dict["flow"], "flow"), flow_refresh_command(cfg, run))
+    flow_src = FlowSource(run / "flow", cameras=tdata.cameras,
+                          in_memory=tdata.in_memory if flow_in_memory is None else flow_in_memory)
+    stats = json.loads((ckpt / "norm_stats.json").read_text())
+    return model, cfg_dict, ckpt, tdata, flow_src, stats
+
+
 def _batches(ds, batch_size: int):
     from torch.utils.data import DataLoader
 
@@ -108,14 +121,10 @@ def write_val_metrics(cfg: HiMemConfig, run: str | os.PathLike) -> Path | None:
     episodes (the checkpoint's train/val split), normalisation stats and flow cache. None when nothing is held out."""
     run = Path(run)
     store = require_store(cfg)
-    model, cfg_dict, ckpt = load_tokenizer(run / "stage1")
+    model, cfg_dict, _, tdata, flow_src, stats = _from_checkpoint(cfg, run, store)
     inputs = cfg_dict["_stage1_inputs"]
     if not inputs["val_episodes"]:
         return None
-    tdata = from_dict(DataConfig, cfg_dict["data"], "data")
-    check_cache(run / "flow", store, from_dict(FlowConfig, cfg_dict["flow"], "flow"), flow_refresh_command(cfg, run))
-    flow_src = FlowSource(run / "flow", cameras=tdata.cameras, in_memory=tdata.in_memory)
-    stats = json.loads((ckpt / "norm_stats.json").read_text())
     sets = [_dataset(store, tdata.cameras, tdata.image_size, stats, inputs[k], flow_src, tdata.in_memory)
             for k in ("train_episodes", "val_episodes")]
     out = run / "stage1" / "val_metrics.json"
@@ -199,12 +208,7 @@ def extract_latents(cfg: HiMemConfig, run: str | os.PathLike, batch_size: int = 
 
     run = Path(run)
     store = require_store(cfg)
-    model, cfg_dict, ckpt = load_tokenizer(run / "stage1")
-    tdata = from_dict(DataConfig, cfg_dict["data"], "data")
-    tflow = from_dict(FlowConfig, cfg_dict["flow"], "flow")
-    check_cache(run / "flow", store, tflow, flow_refresh_command(cfg, run))
-    flow_src = FlowSource(run / "flow", cameras=tdata.cameras)
-    stats = json.loads((ckpt / "norm_stats.json").read_text())
+    model, _, ckpt, tdata, flow_src, stats = _from_checkpoint(cfg, run, store, flow_in_memory=True)
     out = LatentWriter(run / "latents", tokenizer_hash=file_hash(ckpt / "model.safetensors"))
     lengths = {}
     for i in tqdm(store.episode_indices(), desc="extract-latents", unit="ep", disable=not progress):
