@@ -4,10 +4,10 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
-import time
 
 import numpy as np
 import pytest
+from gated_writer import start_gated_writer  # tests/data is on sys.path under pytest
 
 from himem.data.schema import Episode
 from himem.data.store import EpisodeStore
@@ -99,24 +99,6 @@ def test_truncated_and_corrupt_episode_errors(tmp_path):
         EpisodeStore(s.root)
 
 
-def _slow_writer(root):
-    """Append a big episode; the parent kills this process mid-write. Every array of the episode waits a second before it
-    is written (inside the temporary directory), so the parent sees the write in progress however fast the disk is:
-    without the wait, the whole append could fall between two of the parent's polls (seen once in CI)."""
-    import himem.data.store as store_mod
-
-    codec = store_mod._codec
-
-    def slow_codec():
-        time.sleep(1.0)
-        return codec()
-
-    store_mod._codec = slow_codec
-    s = EpisodeStore(root)
-    ep = make_episode(T=4000, size=16, seed=3)
-    s.append(ep)
-
-
 def test_task_counts_per_finished_episode(tmp_path):
     s = _store(tmp_path)
     assert s.task_counts() == {}
@@ -129,18 +111,10 @@ def test_task_counts_per_finished_episode(tmp_path):
 def test_killed_append_is_never_visible(tmp_path):
     s = _store(tmp_path)
     s.append(_ep())
-    ctx = mp.get_context("spawn")
-    p = ctx.Process(target=_slow_writer, args=(str(s.root),))
-    p.start()
-    # wait until the writer has started writing its temporary episode (the directory, not just its owner file), then
-    # kill it
-    def tmp_dirs():
-        return [p for p in (s.root / "episodes").glob(".tmp-*") if p.is_dir()]
-
-    deadline = time.time() + 60
-    while time.time() < deadline and not tmp_dirs():
-        time.sleep(0.01)
-    assert tmp_dirs(), "writer never started"
+    # the writer stops at its first array, inside its temporary episode directory, and is never released: the kill
+    # lands mid-write however fast or loaded the machine is
+    p = start_gated_writer(s.root, tmp_path / "gate", seed=3, T=4000)
+    assert [q for q in (s.root / "episodes").glob(".tmp-*") if q.is_dir()], "the writer's temporary directory is missing"
     os.kill(p.pid, signal.SIGKILL)
     p.join()
     # the writer must have died by the kill, mid-write; a writer that ended by itself (an error in it, or a finished

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from gated_writer import release, start_gated_writer  # tests/data is on sys.path under pytest
 
 from himem.data.store import EpisodeStore
 from himem.data.synthetic import make_episode
@@ -29,32 +30,18 @@ def _tmp_dirs(s):
 
 
 # ---- live writers and `clean` ----------------------------------------------------------------------------------------
-def _slow_append(root, seed):
-    """Append one episode, each array waiting 0.3 s before it is written, so the parent sees the write in progress."""
-    import himem.data.store as store_mod
-
-    codec = store_mod._codec
-
-    def slow_codec():
-        time.sleep(0.3)
-        return codec()
-
-    store_mod._codec = slow_codec
-    EpisodeStore(root).append(make_episode(T=400, size=16, seed=seed))
-
-
 def test_clean_never_removes_a_live_writers_directory(tmp_path):
     s = _store(tmp_path)
     s.append(_ep())
-    p = mp.get_context("spawn").Process(target=_slow_append, args=(str(s.root), 3))
-    p.start()
-    deadline = time.time() + 60
-    while time.time() < deadline and not _tmp_dirs(s):
-        time.sleep(0.01)
-    assert _tmp_dirs(s), "writer never started"
-    removed = [s.clean_tmp() for _ in range(5)]
-    assert removed == [0] * 5 and _tmp_dirs(s)  # a live writer's directory stays
-    p.join()
+    gate = tmp_path / "gate"
+    p = start_gated_writer(s.root, gate, seed=3, T=400)  # it waits, mid-write, until released
+    try:
+        assert _tmp_dirs(s), "the writer's temporary directory is missing while it writes"
+        removed = [s.clean_tmp() for _ in range(5)]
+        assert removed == [0] * 5 and _tmp_dirs(s)  # a live writer's directory stays
+    finally:
+        release(gate)
+        p.join()
     assert p.exitcode == 0
     r = EpisodeStore(s.root)
     assert r.episode_indices() == [0, 1] and r.check() == []
