@@ -56,8 +56,10 @@ QUICKSTART_OVERRIDES_BEFORE_THE_PRESET = [
 ]
 
 
-# What the quickstart preset has changed since: the 15-minute Stage III budget (docs/stage3.md, twenty-fifth session)
-QUICKSTART_CHANGES_SINCE = ["train3.steps=1500", "train3.lr=1e-3", "memory.fixed_point_iters=2"]
+# What the quickstart preset has changed since: the Stage III budget for a 15-minute quickstart (docs/stage3.md,
+# twenty-fifth and thirty-first sessions)
+QUICKSTART_CHANGES_SINCE = ["train3.steps=1000", "train3.lr=1e-3", "memory.fixed_point_iters=2",
+                            "memory.teacher_warmup_steps=200"]
 
 
 def test_the_quickstart_preset_is_the_cpu_preset_with_the_quickstarts_former_overrides():
@@ -76,7 +78,7 @@ def test_budget_scale_multiplies_every_step_count_and_nothing_else():
 
     cfg = get_preset("quickstart")
     base = budget_steps(cfg)
-    assert set(base) == set(BUDGET_STEPS) and base["train3.steps"] == 1500 and all(n > 0 for n in base.values())
+    assert set(base) == set(BUDGET_STEPS) and base["train3.steps"] == 1000 and all(n > 0 for n in base.values())
     assert scaled_budget(cfg, 1.0) == []
     scaled = apply_overrides(cfg, scaled_budget(cfg, 2.5))
     assert budget_steps(scaled) == {k: round(n * 2.5) for k, n in base.items()}

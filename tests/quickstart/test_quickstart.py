@@ -320,7 +320,7 @@ def test_report_links_are_relative_to_the_report(tmp_path, monkeypatch):
 def test_user_overrides_beat_the_quickstart_budget(tmp_path):
     from himem.quickstart.run import Pipeline
 
-    assert QuickstartOptions(out=tmp_path).preset == "quickstart" and get_preset("quickstart").train3.steps == 1500
+    assert QuickstartOptions(out=tmp_path).preset == "quickstart" and get_preset("quickstart").train3.steps == 1000
     p = Pipeline(QuickstartOptions(out=tmp_path / "q", overrides=["train3.steps=5"]))
     assert p.cfg.preset == "quickstart"
     assert p.cfg.train3.steps == 5 and p.cfg.data.image_size == 32 and p.cfg.data.store == str(tmp_path / "q" / "data")
@@ -409,7 +409,7 @@ def test_budget_scale_multiplies_every_stage_and_overrides_still_win(tmp_path):
     from himem.quickstart.run import Pipeline
 
     base = budget_steps(Pipeline(QuickstartOptions(out=tmp_path / "a")).cfg)
-    assert base["train3.steps"] == 1500 and base["policy.ground_steps"] > 0 and all(n > 0 for n in base.values())
+    assert base["train3.steps"] == 1000 and base["policy.ground_steps"] > 0 and all(n > 0 for n in base.values())
     p = Pipeline(QuickstartOptions(out=tmp_path / "b", budget_scale=2.5, overrides=["train2.steps=7"]))
     got = budget_steps(p.cfg)
     assert got == {k: (7 if k == "train2.steps" else round(n * 2.5)) for k, n in base.items()}, got

@@ -150,8 +150,8 @@ def _cpu() -> HiMemConfig:
 def _quickstart() -> HiMemConfig:
     """``himem quickstart``'s experiment: the cpu preset on 32 px frames, Stage III on whole episodes, and a step budget
     that fits the whole quickstart in about 15 min on 2 CPU cores: short Stage I and II, and most of the time in
-    Stage III, where the memory tasks are learned. Stage III takes 1500 steps at twice the cpu preset's learning rate,
-    with 2 fixed-point passes after the warmup (how each number was chosen: docs/stage3.md "Where the cpu and
+    Stage III, where the memory tasks are learned. Stage III takes 1000 steps (the first 200 teacher-forced) at twice
+    the cpu preset's learning rate, with 2 fixed-point passes after the warmup (how each number was chosen: docs/stage3.md "Where the cpu and
     quickstart settings come from").
 
     Throughput on 2 cores of an Intel Xeon (denormals flushed, 200 noisy demonstrations per task, observe_and_pick_up
@@ -169,8 +169,8 @@ def _quickstart() -> HiMemConfig:
         train1=r(cpu.train1, steps=300, batch_size=32),
         skills=r(cpu.skills, steps=300),
         train2=r(cpu.train2, steps=600, batch_size=32),
-        train3=r(cpu.train3, steps=1500, batch_size=8, lr=1e-3),
-        memory=r(cpu.memory, teacher_warmup_steps=300, fixed_point_iters=2),
+        train3=r(cpu.train3, steps=1000, batch_size=8, lr=1e-3),
+        memory=r(cpu.memory, teacher_warmup_steps=200, fixed_point_iters=2),
     )
 
 
