@@ -2,6 +2,7 @@
 
     .venv-libero/bin/python benchmarks/bench_libero_experts.py [--episodes 10] [--suites libero_object,libero_spatial]
         [--collect 3] [--out runs/libero-experts]
+    .venv-libero/bin/python benchmarks/bench_libero_experts.py --suites libero_goal --episodes 10 --collect 0
 
 Runs in the LIBERO venv (``make env-libero``), one simulator process (this one) at a time. For each suite it runs the
 client's ``eval --policy expert`` on every task: the eval's protocol exactly (episode i from the task's shipped init
@@ -9,7 +10,9 @@ state i, seeded 7 * 1000 + i, 10 settle steps, the suite's max steps, success as
 frames (the expert reads the simulator's state). ``--episodes`` per task: the first init states. Then it collects
 ``--collect`` noisy demonstrations of each suite's task 0 at 64 px with both cameras (``collect``'s defaults) and
 reports their cost. Resumable (the eval's log and the collection's files are kept under ``--out``). Prints a table and
-writes ``benchmarks/results/libero_experts.json``.
+writes ``benchmarks/results/libero_experts.json``, or, for ``--suites libero_goal`` alone,
+``benchmarks/results/libero_experts_goal.json`` (LIBERO-Goal's tasks: drawers, the stove's knob, a push and
+pick-and-place onto fixtures; ``collect`` does not record them).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from himem.envclients import libero as L
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITES = ("libero_object", "libero_spatial")
+RESULTS = ROOT / "benchmarks" / "results"
 
 
 def per_task(log: Path, suite: str, names: list[str], episodes: int) -> dict[str, dict]:
@@ -65,9 +69,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--suites", default=",".join(SUITES))
     ap.add_argument("--collect", type=int, default=3, help="demonstrations of each suite's task 0 to time (0: none)")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "libero-experts", help="the runs' logs and files")
-    ap.add_argument("--result", type=Path, default=ROOT / "benchmarks" / "results" / "libero_experts.json")
+    ap.add_argument("--result", type=Path, default=None,
+                    help="default: benchmarks/results/libero_experts.json (libero_experts_goal.json for libero_goal alone)")
     args = ap.parse_args(argv)
     suites = [L.parse_suite(x.strip()) for x in args.suites.split(",") if x.strip()]
+    if args.result is None:
+        args.result = RESULTS / ("libero_experts_goal.json" if suites == ["libero_goal"] else "libero_experts.json")
+    if args.collect and "libero_goal" in suites:
+        raise SystemExit("--collect: collect records LIBERO-Object and LIBERO-Spatial only; give --collect 0 with libero_goal")
     machine = _machine()
     t_all = time.time()
     result = {"what": "scripted-expert success under the eval's protocol (eval --policy expert) and the cost of "

@@ -91,14 +91,14 @@ def test_the_expert_reads_its_goal_from_the_bddl_predicates_and_refuses_others()
              "floor_bin_region": SimpleNamespace(parent_name=None)}
     g = X.parse_goal({"goal_state": [["in", "alphabet_soup_1", "basket_1_contain_region"]],
                       "obj_of_interest": ["alphabet_soup_1", "basket_1"]}, sites, SOUP)
-    assert g == X.Goal("in", "alphabet_soup_1", "basket_1", "basket_1_contain_region")
+    assert g == [X.Goal("in", "alphabet_soup_1", "basket_1", "basket_1_contain_region")]
     g = X.parse_goal({"goal_state": [["On", "akita_black_bowl_1", "plate_1"]], "obj_of_interest": ["akita_black_bowl_1"]},
                      {}, BOWL)
-    assert g == X.Goal("on", "akita_black_bowl_1", "plate_1", None)
-    with pytest.raises(X.ExpertError, match=r"task t: goal .* is not one \(In obj region\).*LIBERO-Object, LIBERO-Spatial"):
-        X.parse_goal({"goal_state": [["open", "wooden_cabinet_1_top_region"]]}, {}, "t")
-    with pytest.raises(X.ExpertError, match="not one"):
-        X.parse_goal({"goal_state": [["on", "a", "b"], ["on", "c", "d"]]}, {}, "t")
+    assert g == [X.Goal("on", "akita_black_bowl_1", "plate_1", None)]
+    with pytest.raises(X.ExpertError, match=r"task t: goal predicate \(close microwave_1\) is not one the scripted expert"):
+        X.parse_goal({"goal_state": [["close", "microwave_1"]]}, {}, "t")
+    with pytest.raises(X.ExpertError, match="task t: no goal predicate"):
+        X.parse_goal({"goal_state": []}, {}, "t")
     with pytest.raises(X.ExpertError, match="belongs to no object"):
         X.parse_goal({"goal_state": [["in", "a", "floor_bin_region"]]}, sites, "t")
     with pytest.raises(X.ExpertError, match="obj_of_interest starts with 'b'"):

@@ -1,12 +1,21 @@
-"""A scripted pick-and-place expert for LIBERO from privileged simulator state (numpy only; no LIBERO import).
+"""A scripted expert for LIBERO from privileged simulator state (numpy only; no LIBERO import).
 
-It solves the tasks whose goal is one BDDL predicate ``(In obj region)`` or ``(On obj target)``: LIBERO-Object's
-"pick up the X and place it in the basket" (``(In X basket_1_contain_region)``) and LIBERO-Spatial's "pick up the
-black bowl ... and place it on the plate" (``(On akita_black_bowl_1 plate_1)``). What it reads, every step, from the
+It solves the tasks whose goal predicates it has a skill for, in the order of the BDDL goal (LIBERO flattens
+``(And ...)`` into a list; ``parse_goal``): ``(In obj region)`` and ``(On obj target)`` by pick and place, the target
+an object (LIBERO-Spatial's ``(On akita_black_bowl_1 plate_1)``) or a region site of an object or fixture
+(LIBERO-Object's ``basket_1_contain_region``, LIBERO-Goal's ``flat_stove_1_cook_region``,
+``wooden_cabinet_1_top_side``, ``wine_rack_1_top_region``); ``(Open drawer-region)`` by pinching the drawer's handle
+and pulling along its slide (an ``In`` whose region is a drawer's opens that drawer first); ``(TurnOn fixture)`` by
+grasping the knob's grip and turning the wrist about the knob's axis; an ``On`` onto a table region, when the
+instruction says push, by pushing the object along the table (LIBERO-Goal's plate; this one does not yet reach the
+region, docs/libero.md). Anything else (LIBERO-10's ``Close``, ``TurnOff``) is an ``ExpertError`` naming the task and
+the predicate. Joint axes, ranges and site positions come from the model each episode; the predicate's own test
+(LIBERO's fixture's ``is_open`` / ``turn_on``, and its ``default_open_ranges`` / ``default_turnon_ranges``) says when
+a drawer is open and a knob on. What it reads, every step, from the
 simulator (``env.sim.data`` through the client's ``LiberoEnv``): the pose of every collision geom of every LIBERO
 object and fixture (their bodies come from the env's ``objects_dict`` / ``fixtures_dict`` and ``obj_body_id``), the
-grip site's pose (the frame robosuite's OSC controller moves) and the finger joints. It writes LIBERO's 7-D OSC_POSE
-delta action (dx, dy, dz, droll, dpitch, dyaw, gripper), which the env's controller executes.
+grip site's pose (the frame robosuite's OSC controller moves), the finger joints and the goal's joints. It writes
+LIBERO's 7-D OSC_POSE delta action (dx, dy, dz, droll, dpitch, dyaw, gripper), which the env's controller executes.
 
 **How it moves.** Phases, each a closed-loop move of the grip site toward a target (a proportional step, scaled so
 that no component passes the action's range: straight moves): ``approach`` (above the grasp point along a route at
@@ -70,47 +79,102 @@ SPACING = 0.008  # obstacle points on geom bounding boxes (m)
 R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 MAX_REACH = 0.66  # shoulder (link 2) to wrist (link 6) beyond which the fingers are tipped; the arm is straight at 0.72
 TILTS = tuple(math.radians(d) for d in (0, 10, 20, 30))
-PHASES = ("approach", "descend", "close", "slide", "carry", "release", "retreat", "hold")  # in order; expert.phase
+PHASES = ("approach", "descend", "close", "slide", "carry", "release", "retreat", "hold")  # pick and place, in order
+# expert.phase of the other goals: a drawer reach, insert, close, pull; a knob approach, descend, grip, twist (both
+# then release, retreat, hold); a push approach, descend, push (lift between lines), retreat, hold
 MAX_TRIES = 3
+PINCH_TIP = math.radians(20)  # a drawer's handle is pinched with the fingers this far below horizontal
+PRE_PULL = 0.07  # the hand lines up this far in front of a drawer's handle before it moves in
+GRIP_DEPTH = 0.025  # a knob's grip: its points within this of its top
+OPEN_SHORT = 0.01  # a drawer opened for an In goal stops this short of its open range (metres)
+PUSH_TOL = 0.008  # a push ends with the object's centre this close to the region's
+REPUSH = 0.05  # a push is planned again after the object has moved this far
+RIM_MIN = 0.006  # a dish's rim stands this far over its floor, or more (LIBERO's plate: 1 cm)
 
 
 class ExpertError(RuntimeError):
-    """A task this expert does not solve (its goal is not one In / On predicate)."""
+    """A task this expert does not solve (a goal predicate it has no skill for), or a goal it cannot resolve."""
+
+
+PICK_KINDS = ("in", "on")  # the goals done by pick and place
+SUPPORTED = "(In obj region), (On obj target), (Open drawer-region), (TurnOn knob-fixture)"
 
 
 @dataclass(frozen=True)
 class Goal:
-    """What to move where, from the task's BDDL goal: ``kind`` "in" (a region site) or "on" (an object)."""
+    """One step of the task, from a BDDL goal predicate. ``kind``: "in" (into a region site), "on" (onto an object,
+    or onto a region site), "push" (an object slid onto a table region), "open" (a drawer pulled open), "turnon"
+    (a knob turned)."""
 
     kind: str
-    obj: str  # the object to pick (LIBERO's object name, e.g. "alphabet_soup_1")
-    target: str  # the object it goes into / onto ("basket_1", "plate_1")
-    region: str | None  # "in": the region site ("basket_1_contain_region"); "on": None
+    obj: str  # the object moved ("alphabet_soup_1"), or the fixture worked ("wooden_cabinet_1", "flat_stove_1")
+    target: str | None  # the object or fixture it goes into / onto ("basket_1", "plate_1", "flat_stove_1"); None: none
+    region: str | None  # the region site ("basket_1_contain_region", "wooden_cabinet_1_middle_region"); None: none
+    joints: tuple[str, ...] = ()  # "open" / "turnon": the joints the predicate reads
 
 
-def parse_goal(parsed_problem: dict[str, Any], sites: dict[str, Any], task: str) -> Goal:
-    """The pick-and-place goal of a parsed LIBERO problem (``env.parsed_problem``; ``sites``: ``object_sites_dict``).
+def parse_goal(parsed_problem: dict[str, Any], sites: dict[str, Any], task: str,
+               joints: dict[str, Any] | None = None) -> list[Goal]:
+    """The goals of a parsed LIBERO problem (``env.parsed_problem``; ``sites``: ``object_sites_dict``; ``joints``:
+    object / fixture name -> its joint names, for ``TurnOn``), in the order the expert does them.
 
-    LIBERO-Object: ``[["in", "alphabet_soup_1", "basket_1_contain_region"]]``; LIBERO-Spatial:
-    ``[["on", "akita_black_bowl_1", "plate_1"]]``. The object must also be the first of ``obj_of_interest``."""
+    LIBERO flattens ``(And ...)`` into the list ``goal_state``; each predicate becomes one goal, in order:
+    ``["in", obj, region]`` (a region site of an object or fixture; one whose site moves on joints, a drawer's,
+    is opened first: an "open" goal comes before it), ``["on", obj, target]`` (an object, or a region site of a
+    fixture such as ``flat_stove_1_cook_region``; a table region, which belongs to no object, is pushed onto when
+    the instruction says "push"), ``["open", region]`` (a drawer's region site, with the joints it moves on),
+    ``["turnon", fixture]``. The first object moved must be the first of ``obj_of_interest``."""
     goal = [list(map(str, g)) for g in parsed_problem.get("goal_state", [])]
-    if len(goal) != 1 or len(goal[0]) != 3 or goal[0][0].lower() not in ("in", "on"):
-        raise ExpertError(f"task {task}: goal {goal} is not one (In obj region) / (On obj target) predicate; the scripted "
-                          "expert solves pick-and-place tasks (LIBERO-Object, LIBERO-Spatial), not this one")
-    kind, obj, where = goal[0][0].lower(), goal[0][1], goal[0][2]
+    if not goal:
+        raise ExpertError(f"task {task}: no goal predicate; the scripted expert solves {SUPPORTED} goals")
+    words = [str(w).lower() for w in parsed_problem.get("language_instruction", [])] or task.lower().split("_")
+    push = bool(words) and words[0] == "push"
+    joints = joints or {}
+    out: list[Goal] = []
+    for g in goal:
+        name = g[0].lower()
+        if name in PICK_KINDS and len(g) == 3:
+            obj, where = g[1], g[2]
+            if name == "in" or where in sites:
+                if where not in sites:
+                    raise ExpertError(f"task {task}: goal region {where!r} of ({' '.join(g)}) is not one of the env's "
+                                      f"sites ({', '.join(sites)})")
+                parent = getattr(sites[where], "parent_name", None)
+                if not parent:
+                    if name == "on" and push:
+                        out.append(Goal("push", obj, None, where))
+                        continue
+                    raise ExpertError(f"task {task}: goal region {where!r} of ({' '.join(g)}) belongs to no object (a "
+                                      "table region?); the expert places into an object's region, as LIBERO-Object's "
+                                      "basket_1_contain_region, and pushes onto a table region only when the "
+                                      "instruction says push")
+                moves = tuple(getattr(sites[where], "joints", None) or ())
+                if name == "in" and moves:  # a drawer's region: the drawer is opened first
+                    out.append(Goal("open", str(parent), None, where, moves))
+                out.append(Goal(name, obj, str(parent), where))
+            else:
+                out.append(Goal(name, obj, where, None))
+        elif name == "open" and len(g) == 2:
+            site = sites.get(g[1])
+            moves = tuple(getattr(site, "joints", None) or ()) if site is not None else ()
+            if site is None or not getattr(site, "parent_name", None) or not moves:
+                raise ExpertError(f"task {task}: goal (Open {g[1]}): the expert opens a drawer named by its region "
+                                  "site (a site of a fixture that moves on a joint, as wooden_cabinet_1_middle_region)")
+            out.append(Goal("open", str(site.parent_name), None, g[1], moves))
+        elif name == "turnon" and len(g) == 2:
+            moves = tuple(joints.get(g[1]) or ())
+            if not moves:
+                raise ExpertError(f"task {task}: goal (TurnOn {g[1]}): {g[1]!r} has no joint to turn")
+            out.append(Goal("turnon", g[1], None, None, moves))
+        else:
+            raise ExpertError(f"task {task}: goal predicate ({' '.join(g)}) is not one the scripted expert solves; it "
+                              f"solves {SUPPORTED} goals (LIBERO-Object, LIBERO-Spatial, LIBERO-Goal), not this one")
+    moved = [g for g in out if g.kind in (*PICK_KINDS, "push")]
     interest = list(parsed_problem.get("obj_of_interest", []))
-    if interest and interest[0] != obj:
-        raise ExpertError(f"task {task}: the goal moves {obj!r} but obj_of_interest starts with {interest[0]!r}; "
-                          "expected the picked object first, as every LIBERO-Object and LIBERO-Spatial task has it")
-    if kind == "in":
-        if where not in sites:
-            raise ExpertError(f"task {task}: goal region {where!r} is not one of the env's sites ({', '.join(sites)})")
-        parent = getattr(sites[where], "parent_name", None)
-        if not parent:
-            raise ExpertError(f"task {task}: goal region {where!r} belongs to no object (a floor region?); the expert "
-                              "places into an object's region, as LIBERO-Object's basket_1_contain_region")
-        return Goal("in", obj, str(parent), where)
-    return Goal("on", obj, where, None)
+    if moved and interest and interest[0] != moved[0].obj:
+        raise ExpertError(f"task {task}: the goal moves {moved[0].obj!r} but obj_of_interest starts with {interest[0]!r}; "
+                          "expected the moved object first, as every LIBERO-Object, -Spatial and -Goal task has it")
+    return out
 
 
 # ---- geometry ------------------------------------------------------------------------------------------------------------
@@ -327,29 +391,97 @@ class Grasp:
 OPEN, CLOSED = -1.0, 1.0
 
 
+@dataclass
+class Articulation:
+    """The joints an "open" / "turnon" goal moves (a drawer's slide, a knob's hinge), read from the model, and the
+    predicate's own test of them: LIBERO's fixture decides, from a joint's qpos, whether it is open / on
+    (``is_open`` / ``turn_on``; ``WoodenCabinet``: open below -0.14 m, ``FlatStove``: on from 0.5 rad)."""
+
+    joints: list[int]  # joint ids
+    qadr: list[int]  # their qpos addresses
+    body: int  # the body the first joint moves (the drawer, the knob)
+    slide: bool  # a slide joint (metres) or a hinge (radians)
+    lo: float  # the predicate's range of the first joint ("default_open_ranges", "default_turnon_ranges")
+    hi: float
+    test: Any  # qpos -> bool: the fixture's is_open / turn_on
+
+    @classmethod
+    def of(cls, model, problem, goal: Goal, task: str) -> Articulation:
+        fixture = problem.get_object(goal.obj)
+        method, key = ("is_open", "default_open_ranges") if goal.kind == "open" else ("turn_on", "default_turnon_ranges")
+        test = getattr(fixture, method, None)
+        ranges = list((getattr(fixture, "object_properties", {}) or {}).get("articulation", {}).get(key, []))
+        if test is None or len(ranges) != 2:
+            raise ExpertError(f"task {task}: goal ({goal.kind} {goal.region or goal.obj}): {goal.obj!r} has no {method} "
+                              f"test with a {key} range; the expert opens drawers and turns knobs that have them")
+        ids = [model.joint(n).id for n in goal.joints]
+        kind = int(model.jnt_type[ids[0]])
+        if kind not in (2, 3):  # mjJNT_SLIDE, mjJNT_HINGE
+            raise ExpertError(f"task {task}: joint {goal.joints[0]!r} of {goal.obj!r} is neither a slide nor a hinge")
+        return cls(ids, [int(model.jnt_qposadr[j]) for j in ids], int(model.jnt_bodyid[ids[0]]), kind == 2,
+                   float(min(ranges)), float(max(ranges)), test)
+
+    def qpos(self, data) -> float:
+        return float(data.qpos[self.qadr[0]])
+
+    def holds(self, data) -> bool:
+        """The goal's predicate as LIBERO evaluates it: any of the joints in the fixture's range."""
+        return any(bool(self.test(float(data.qpos[a]))) for a in self.qadr)
+
+    def want(self, data, short: bool = False) -> float:
+        """Where the expert drives the first joint: past the range's nearer end by half the range, at most 0.3; or,
+        ``short`` (a drawer opened only so that something goes in: no Open predicate to meet), ``OPEN_SHORT`` short
+        of that end, which leaves the drawer's front clear of a bowl standing in front of it."""
+        q = self.qpos(data)
+        if self.lo <= q <= self.hi and not short:
+            return q
+        margin = -OPEN_SHORT if short else min(0.5 * (self.hi - self.lo), 0.3)
+        return self.lo + margin if q < self.lo else self.hi - margin
+
+    def axis(self, model, data) -> np.ndarray:
+        """The first joint's axis in the world (unit)."""
+        a = data.xmat[self.body].reshape(3, 3) @ model.jnt_axis[self.joints[0]]
+        return a / np.linalg.norm(a)
+
+
 class PickPlaceExpert:
-    """``reset()`` at each episode's start, then ``act() -> (7,)`` every step; it plans at its first ``act()``, so the
-    settle steps may come between.
+    """The expert of one task: its goals (``parse_goal``) done in order, each by its skill (pick and place, a drawer
+    opened, a knob turned, a push). ``reset()`` at each episode's start, then ``act() -> (7,)`` every step; it plans
+    at its first ``act()``, so the settle steps may come between.
 
     ``env`` is the client's ``LiberoEnv`` (``env.env.env`` is LIBERO's problem env; ``env.model`` / ``env.data``
     its MuJoCo model and data)."""
 
     def __init__(self, env, task: str = ""):
         self.env = env
+        self.task = task
         problem = env.env.env
-        self.goal = parse_goal(problem.parsed_problem, problem.object_sites_dict, task)
+        self.problem = problem
         names = {**{n: problem.obj_body_id[n] for n in problem.objects_dict},
                  **{n: problem.obj_body_id[n] for n in problem.fixtures_dict}}
-        for n in (self.goal.obj, self.goal.target):
-            if n not in names:
-                raise ExpertError(f"task {task}: goal object {n!r} is not among the env's objects ({', '.join(names)})")
+        joints = {n: [str(j) for j in (getattr(problem.get_object(n), "joints", None) or []) if isinstance(j, str)]
+                  for n in names} if hasattr(problem, "get_object") else {}
+        self.goals = parse_goal(problem.parsed_problem, problem.object_sites_dict, task, joints)
+        for goal in self.goals:
+            for n in (goal.obj, goal.target):
+                if n is not None and n not in names:
+                    raise ExpertError(f"task {task}: goal object {n!r} is not among the env's objects ({', '.join(names)})")
+        self.names = list(names)
         self.scene = Scene(env.model, env.data, names)
-        self.others = [n for n in names if n != self.goal.obj]
         self.site = env.model.site("gripper0_grip_site").id
-        self.region_site = env.model.site(self.goal.region).id if self.goal.region else None
         self.shoulder_body = env.model.body("robot0_link2").id
         self.wrist_body = env.model.body("robot0_link6").id
+        self.articulations = [Articulation.of(env.model, problem, g, task) if g.kind in ("open", "turnon") else None
+                              for g in self.goals]
         self.reset()
+
+    def _set_goal(self, k: int) -> None:
+        """Work on goal ``k`` from here: the object it moves, what stands in the way, its region site."""
+        self.k = k
+        self.goal = self.goals[k]
+        self.others = [n for n in self.names if n != self.goal.obj]
+        self.region_site = self.env.model.site(self.goal.region).id if self.goal.region else None
+        self.art = self.articulations[k]
 
     # -- state ------------------------------------------------------------------------------------------------------
     def eef(self) -> np.ndarray:
@@ -372,16 +504,30 @@ class PickPlaceExpert:
 
     def reset(self) -> None:
         """Forget the last episode; the next ``act()`` plans from the scene as it is then."""
-        self.phase, self.t_phase, self.steps, self.tries = "approach", 0, 0, 0
+        self._set_goal(0)
+        self.steps = 0
+        self._restart()
+
+    def _restart(self) -> None:
+        """The state of a goal not yet begun."""
+        self.phase, self.t_phase, self.tries = "approach", 0, 0
         self.grasp: Grasp | None = None
         self.route: Route | None = None
         self.hold_at: np.ndarray | None = None
         self.yaw, self.tilt = self.yaw_now(), 0.0
         self.reach_dir = np.array([1.0, 0.0])
         self.carry_fp: Footprint | None = None
+        self.rot: np.ndarray | None = None  # an orientation other than fingers-down (the drawer's pinch)
+        self.waypoints: list[np.ndarray] = []
         self.history: list[np.ndarray] = []
-        self.log: list[str] = []
+        self.log: list[str] = [] if self.steps == 0 else self.log
         self._planned = False
+
+    def _next_goal(self) -> None:
+        """On to the next goal (planned at the next ``act()``)."""
+        self.log.append(f"{self.steps}:goal({self.k + 1})")
+        self._set_goal(self.k + 1)
+        self._restart()
 
     def _go(self, phase: str) -> None:
         self.log.append(f"{self.steps}:{phase}")
@@ -424,6 +570,9 @@ class PickPlaceExpert:
                 p2 = centre[:2] + r * u
                 cands.append((np.array([p2[0], p2[1], z]), t, 0.01, True))
         own = self.scene.points([self.goal.obj])
+        # the descent is checked from 5 cm over its start; after an earlier goal (a drawer opened beside the object,
+        # its front wall under the hand) from any height, so a grasp under a part that moved is not taken
+        window = 0.05 if self.k == 0 else np.inf
         best = None
         for point, t, width, rim in cands:
             yaw = _nearest_yaw(t, now)
@@ -434,7 +583,7 @@ class PickPlaceExpert:
                 zs, low = fp.under(own, point[:2], yaw)
                 if np.any((zs > point[2] + low - 0.002) & (zs < point[2] + FINGER_REACH)):
                     break  # the object itself is under a finger: narrower only gets worse
-                hits, near = (self._hits(f, obstacles, point, yaw, hover) for f in (fp, fp.dilated(1)))
+                hits, near = (self._hits(f, obstacles, point, yaw, hover + window) for f in (fp, fp.dilated(1)))
                 key = (hits, round(stretch / 0.02), round(near / 20), k, round(abs(_wrap(yaw - now)) / math.radians(20)), width)
                 if best is None or key < best[0]:
                     best = (key, Grasp(point, point - centre, yaw, width, rim, hits, top, k))
@@ -445,10 +594,10 @@ class PickPlaceExpert:
         return best[1]
 
     @staticmethod
-    def _hits(fp: Footprint, pts: np.ndarray, point: np.ndarray, yaw: float, hover: float) -> int:
-        """Obstacle points the footprint passes through on a vertical descent from ``hover`` to ``point``."""
+    def _hits(fp: Footprint, pts: np.ndarray, point: np.ndarray, yaw: float, top: float) -> int:
+        """Obstacle points the footprint passes through on a vertical descent from ``top`` to ``point``."""
         zs, low = fp.under(pts, point[:2], yaw)
-        return int(np.sum((zs > point[2] + low) & (zs < hover + 0.05)))
+        return int(np.sum((zs > point[2] + low) & (zs < top)))
 
     @staticmethod
     def _hover(grasp_z: float, top: float) -> float:
@@ -470,6 +619,15 @@ class PickPlaceExpert:
         return float(np.linalg.norm(point + self._want_rot(yaw, tilt) @ self.wrist_local - shoulder))
 
     def _plan(self) -> None:
+        """Plan the current goal from the scene as it is now."""
+        if self.goal.kind in PICK_KINDS:
+            self._plan_pick()
+        elif self.goal.kind == "push":
+            self._plan_push()
+        else:
+            self._plan_articulation()
+
+    def _plan_pick(self) -> None:
         """Plan the grasp and the route above it from the scene as it is now."""
         self._planned = True
         self.wrist_local = self.eef_rot().T @ (np.array(self.env.data.xpos[self.wrist_body]) - self.eef())
@@ -539,7 +697,8 @@ class PickPlaceExpert:
         return a * (vmax / m) if m > vmax else a  # scaled, not clipped: straight moves
 
     def _turn(self) -> np.ndarray:
-        err = rotvec(self._want_rot(self.yaw, self.tilt) @ self.eef_rot().T)
+        want = self.rot if self.rot is not None else self._want_rot(self.yaw, self.tilt)
+        err = rotvec(want @ self.eef_rot().T)
         return np.clip(KR * err / ROT_SCALE, -1.0, 1.0)
 
     def _command(self) -> float:
@@ -574,6 +733,14 @@ class PickPlaceExpert:
         return np.concatenate([np.clip(a[:3], -1.0, 1.0), self._turn(), [a[3]]])
 
     def _step(self) -> np.ndarray:
+        """This step's (dx, dy, dz, gripper), by the current goal's kind."""
+        if self.goal.kind in PICK_KINDS:
+            return self._step_pick()
+        if self.goal.kind == "push":
+            return self._step_push()
+        return self._step_articulation()
+
+    def _step_pick(self) -> np.ndarray:
         """This step's (dx, dy, dz, gripper), by phase."""
         g, eef, obj = self.grasp, self.eef(), self.obj()
         if self.phase == "approach":  # above the grasp point, at the height the way there needs
@@ -644,9 +811,292 @@ class PickPlaceExpert:
             if np.linalg.norm(self.hold_at - eef) < 0.01:
                 self._go("hold")
             return np.append(self._move(self.hold_at, vmax=0.6), OPEN)
-        if self.hold_at is None:  # hold
+        if self.k + 1 < len(self.goals):  # hold: or on to the next goal
+            self._next_goal()
+            return np.append(self._move(eef), OPEN)
+        if self.hold_at is None:
             self.hold_at = eef.copy()
         return np.append(self._move(self.hold_at), OPEN)
+
+    # -- articulations: a drawer pulled open, a knob turned ----------------------------------------------------------
+    def _body_corners(self, body: int) -> np.ndarray:
+        """World corners of the collision geoms' boxes of one body (a drawer, a knob), by geom: (G, 8, 3)."""
+        m, d = self.env.model, self.env.data
+        aabb = np.asarray(m.geom_aabb).reshape(-1, 6)
+        out = [d.geom_xpos[g] + (aabb[g, :3] + _corners(aabb[g, 3:])) @ d.geom_xmat[g].reshape(3, 3).T
+               for g in range(m.ngeom) if int(m.geom_bodyid[g]) == body and (m.geom_contype[g] or m.geom_conaffinity[g])]
+        if not out:
+            raise ExpertError(f"task {self.task}: {self.goal.obj!r}'s moving part has no collision geom to take hold of")
+        return np.stack(out)
+
+    def _plan_articulation(self) -> None:
+        self._planned = True
+        art, d = self.art, self.env.data
+        self.want_q = art.want(d, short=self.k + 1 < len(self.goals))
+        self.q0 = art.qpos(d)
+        if art.slide:
+            self._plan_drawer()
+        else:
+            self._plan_knob()
+
+    def _plan_drawer(self) -> None:
+        """The drawer's handle (its part that stands out furthest along the pull) is pinched across its height, the
+        fingers pointing into the drawer, tipped ``PINCH_TIP`` below horizontal: the hand (21 cm along the closing
+        axis) then stands clear of the cabinet above the handle and of the table below it. From ``PRE_PULL`` in
+        front of the handle the hand moves in, closes, and pulls along the joint's axis until the predicate holds."""
+        m, d = self.env.model, self.env.data
+        a = self.art.axis(m, d) * (1.0 if self.want_q > self.q0 else -1.0)
+        u = np.array([a[0], a[1], 0.0])
+        if np.linalg.norm(u) < 0.5:
+            raise ExpertError(f"task {self.task}: {self.goal.joints[0]!r} does not slide horizontally; the expert pulls "
+                              "drawers")
+        self.u = u = u / np.linalg.norm(u)
+        geoms = self._body_corners(self.art.body)
+        handle = geoms[int(np.argmax((geoms @ u).max(axis=1)))]
+        self.grasp_at = (handle.min(axis=0) + handle.max(axis=0)) / 2.0
+        t = PINCH_TIP
+        z = np.array([0.0, 0.0, 1.0])
+        p = -u * math.cos(t) - z * math.sin(t)  # out of the fingertips: into the drawer, tipped down
+        c = u * math.sin(t) - z * math.cos(t)  # the closing axis, across the handle's height
+        self.rot = np.stack([c, np.cross(p, c), p], axis=1)
+        self.pre = self.grasp_at + u * PRE_PULL
+        self.log.append(f"drawer(q={self.q0:.3f},want={self.want_q:.3f},handle={np.round(self.grasp_at, 3).tolist()})")
+        self._go("reach")
+
+    def _plan_knob(self) -> None:
+        """The knob's raised grip (its collision geoms' points within ``GRIP_DEPTH`` of its top) is grasped at its
+        middle across its narrowest direction, the fingertips just clear of the rest of the knob; the wrist then
+        turns about the vertical by the angle the joint still needs."""
+        m, d = self.env.model, self.env.data
+        axis = self.art.axis(m, d)
+        if abs(axis[2]) < 0.9:
+            raise ExpertError(f"task {self.task}: {self.goal.joints[0]!r} does not turn about the vertical; the expert "
+                              "turns knobs on a horizontal panel")
+        self.turn_sign = 1.0 if (self.want_q > self.q0) == (axis[2] > 0) else -1.0
+        pts = self._body_corners(self.art.body).reshape(-1, 3)
+        top = float(pts[:, 2].max())
+        grip = pts[pts[:, 2] > top - GRIP_DEPTH]
+        best = None
+        for deg in range(0, 180, 5):
+            th = math.radians(deg)
+            e = np.array([math.cos(th), math.sin(th)])
+            w = float(np.ptp(grip[:, :2] @ e))
+            if best is None or w < best[0]:
+                best = (w, th)
+        width, th = best
+        e, f = np.array([math.cos(th), math.sin(th)]), np.array([-math.sin(th), math.cos(th)])
+        pe, pf = grip[:, :2] @ e, grip[:, :2] @ f
+        centre = e * (pe.max() + pe.min()) / 2 + f * (pf.max() + pf.min()) / 2
+        yaw = _nearest_yaw(th, self.yaw_now())
+        k = next((i for i in range(len(OPENINGS) - 1, -1, -1) if OPENINGS[i] >= width + 0.014), 0)
+        own = self.scene.points([self.goal.obj])
+        zs, low = gripper_footprint(OPENINGS[k]).under(own, centre, yaw)
+        z = float(np.max(zs - low)) + 0.004 if len(zs) else top
+        point = np.array([centre[0], centre[1], z])
+        self.grasp = Grasp(point, point - self.scene.pos(self.goal.obj), yaw, width, False, 0, top, k)
+        self.yaw = yaw
+        self.route = Route(gripper_footprint(OPENINGS[k]).dilated(), self._obstacles(), self.eef(), point, yaw)
+        self.log.append(f"knob(q={self.q0:.3f},want={self.want_q:.3f},width={width:.3f},open={OPENINGS[k]:.3f},z={z:.3f})")
+        self._go("approach")
+
+    def _step_articulation(self) -> np.ndarray:
+        art, d, eef = self.art, self.env.data, self.eef()
+        done = art.holds(d)
+        if self.k + 1 < len(self.goals) and self._planned:  # opened for the next goal: as far as planned
+            done = done or (art.qpos(d) - self.want_q) * (self.want_q - self.q0) > -0.005
+        if self.phase in ("reach", "insert", "approach", "descend") and done:  # already open / on: nothing to do
+            self._go("retreat")
+        if self.phase == "reach":  # in front of the handle, the wrist turned to the pinch
+            aligned = float(np.linalg.norm(rotvec(self.rot @ self.eef_rot().T))) < math.radians(8)
+            far = np.linalg.norm(self.pre - eef) > 0.01
+            if (not far and aligned) or self.t_phase > 120:
+                self._go("insert")
+            return np.append(self._move(self.pre, vmax=1.0 if far else 0.5), OPEN)
+        if self.phase == "insert":
+            if np.linalg.norm(self.grasp_at - eef) < 0.005 or (self.t_phase > 8 and self._stuck()) or self.t_phase > 60:
+                self.hold_at = eef.copy()
+                self._go("close")
+            return np.append(self._move(self.grasp_at, vmax=0.5), OPEN)
+        if self.phase == "close":
+            if self.t_phase >= 10:
+                self.q_close = art.qpos(d)
+                self.pull_to = eef + self.u * abs(self.want_q - self.q_close) + self.u * 0.01
+                self._go("pull")
+            return np.append(self._move(self.hold_at), CLOSED)
+        if self.phase == "pull":  # along the joint's axis until the predicate holds
+            if done:
+                self._go("release")
+            elif self.t_phase > 20 and self._stuck(window=10, eps=0.002):
+                return self._retry_articulation("pull stalled")
+            elif self.finger_width() < CLOSED_EMPTY - 0.0005:
+                return self._retry_articulation("lost the handle")
+            return np.append(self._move(self.pull_to, vmax=0.6), CLOSED)
+        if self.phase == "approach":  # above the knob's grip
+            g = self.grasp
+            hover = self._hover(g.point[2], g.top)
+            tgt = self.route.target(eef, hover, b=g.point)
+            near = np.linalg.norm(g.point[:2] - eef[:2]) < 0.006 and eef[2] < hover + 0.02
+            turned = abs(_wrap(self.yaw_now() - self.yaw)) < math.radians(6)
+            if (near and turned and self._opened()) or self.t_phase > 100:
+                self._go("descend")
+            return np.append(self._move(tgt), self._open_to())
+        if self.phase == "descend":
+            tgt = self.grasp.point
+            if np.linalg.norm(tgt - eef) < 0.004 or self._stuck() or self.t_phase > 60:
+                self.hold_at = eef.copy()
+                self._go("grip")
+            return np.append(self._move(tgt, vmax=0.6), self._open_to())
+        if self.phase == "grip":
+            if self.t_phase >= 8:
+                self.q_close, self.yaw_close = art.qpos(d), self.yaw
+                self._go("twist")
+            return np.append(self._move(self.hold_at), CLOSED)
+        if self.phase == "twist":  # the wrist about the vertical by what the joint still needs, the hand in place
+            if done:
+                self._go("release")
+            elif self.t_phase > 40 and self._stuck(window=10, eps=0.0005) and abs(self.yaw_now() - self.yaw) < 0.05:
+                return self._retry_articulation("knob did not turn")
+            self.yaw = self.yaw_close + self.turn_sign * (self.want_q - self.q_close)
+            return np.append(self._move(self.hold_at), CLOSED)
+        if self.phase == "release":
+            if self.t_phase == 1:
+                self.hold_at = eef.copy()
+            if self.t_phase >= 6:
+                self._go("retreat")
+            return np.append(self._move(self.hold_at), OPEN)
+        if self.phase == "retreat":  # out of the handle along the pull (a drawer), then up
+            if self.t_phase == 1:
+                back = self.u * 0.06 if self.art.slide and self.rot is not None else np.zeros(3)
+                self.waypoints = [eef + back, eef + back + np.array([0.0, 0.0, 0.08])]
+            wp = self.waypoints[0]
+            if np.linalg.norm(wp - eef) < 0.01 or self.t_phase > 60:
+                self.waypoints.pop(0)
+                self.t_phase = 1 if self.waypoints else self.t_phase
+                if not self.waypoints:
+                    self._go("hold")
+                    self.hold_at = eef.copy()
+            return np.append(self._move(wp, vmax=0.6), OPEN)
+        if self.k + 1 < len(self.goals) and done:  # hold: or on to the next goal
+            self._next_goal()
+            return np.append(self._move(eef), OPEN)
+        if self.hold_at is None:
+            self.hold_at = eef.copy()
+        return np.append(self._move(self.hold_at), OPEN)
+
+    def _retry_articulation(self, why: str) -> np.ndarray:
+        """Open, back off and plan again (``MAX_TRIES`` tries); then hold."""
+        self.tries += 1
+        self.log.append(f"{self.steps}:retry({why})")
+        if self.tries >= MAX_TRIES:
+            self._go("retreat")
+            self.t_phase = 1
+            self.waypoints = [self.eef() + np.array([0.0, 0.0, 0.05])]
+        else:
+            self._planned = False
+        back = self.u * 0.03 if self.art.slide else np.array([0.0, 0.0, 0.03])
+        return np.append(self._move(self.eef() + back), OPEN)
+
+    # -- push: an object slid along the table onto a region ----------------------------------------------------------
+    def _plan_push(self) -> None:
+        """The closed fingers side by side (the closing axis across the push) push the object along the line to the
+        region's centre. A dish (its rim ``RIM_MIN`` or more above its floor, as LIBERO's plate) is pushed from
+        inside, the fingers against the rim on the side it moves to, the fingertips just above its floor: the hand
+        then stays on the robot's side of the object, where the far side is out of the arm's reach. Anything else
+        is pushed from behind, the fingertips just above the table. Of the lines turned by up to 60 degrees from the
+        direct one, the nearest whose start leaves the hand clear of other objects is taken; it is planned again
+        every ``REPUSH`` of travel."""
+        self._planned = True
+        goal_xy = np.array(self.env.data.site_xpos[self.region_site])[:2]
+        o = self.obj()
+        corners = self.scene.corners(self.goal.obj)
+        top, bottom = float(corners[:, 2].max()), float(corners[:, 2].min())
+        r = np.linalg.norm(corners[:, :2] - o[:2], axis=1)
+        rim = corners[corners[:, 2] > top - 0.003]
+        r_in = float(np.linalg.norm(rim[:, :2] - o[:2], axis=1).min()) if len(rim) else 0.0
+        inner = corners[r < r_in - 0.01]
+        floor = float(inner[:, 2].max()) if len(inner) else top
+        self.push_inside = top - floor >= RIM_MIN and r_in > 0.04
+        self.push_z = (floor if self.push_inside else bottom) - FINGER_BOTTOM + 0.003
+        d0 = goal_xy - o[:2]
+        base = math.atan2(d0[1], d0[0])
+        obstacles = self._obstacles()
+        fp = gripper_footprint(0.0)
+        best = None
+        for turn in (0, 15, -15, 30, -30, 45, -45, 60, -60):
+            th = base + math.radians(turn)
+            dirn = np.array([math.cos(th), math.sin(th)])
+            reach = float(((corners[:, :2] - o[:2]) @ dirn).max())
+            for spin in (0, 30, -30, 60, -60, 90):  # the closing axis across the push, or turned toward along it
+                yaw = _nearest_yaw(th + math.pi / 2 + math.radians(spin), self.yaw_now())
+                c, s_ = abs(math.cos(yaw - th)), abs(math.sin(yaw - th))
+                depth = (FINGER_THICK + 0.001) * c + FINGER_HALF_WIDTH * s_  # the closed fingers' half extent along the push
+                if self.push_inside:  # the contact face this far behind the leading rim's inside
+                    lead = r_in - depth
+                    start = o[:2] + dirn * (lead - 0.006)
+                else:
+                    lead = -(reach + depth)
+                    start = o[:2] + dirn * (lead - 0.004)
+                zs, low = fp.under(obstacles, start, yaw)
+                hits = int(np.sum(zs > self.push_z + low - 0.004))
+                key = (hits, abs(turn), abs(spin))
+                if best is None or key < best[0]:
+                    best = (key, dirn, start, yaw, lead, turn)
+            if best[0][0] == 0:
+                break
+        (hits, _, _), self.push_dir, start, self.yaw, self.push_lead, turn = best
+        self.push_from = o[:2].copy()
+        self.push_start = np.array([start[0], start[1], self.push_z])
+        self.route = Route(gripper_footprint(0.0).dilated(), obstacles, self.eef(), start, self.yaw)
+        self.grasp = Grasp(self.push_start, np.zeros(3), self.yaw, 0.0, False, hits, top, 0)
+        self.log.append(f"push(inside={int(self.push_inside)},turn={turn},hits={hits},"
+                        f"start={np.round(self.push_start, 3).tolist()})")
+        self._go("approach")
+
+    def _step_push(self) -> np.ndarray:
+        eef, o = self.eef(), self.obj()
+        goal_xy = np.array(self.env.data.site_xpos[self.region_site])[:2]
+        if self.phase == "approach":  # above the start behind the object, the fingers closed
+            hover = self.grasp.top - FINGER_BOTTOM + 0.02
+            tgt = self.route.target(eef, hover, b=self.push_start)
+            near = np.linalg.norm(self.push_start[:2] - eef[:2]) < 0.008 and eef[2] < hover + 0.02
+            turned = abs(_wrap(self.yaw_now() - self.yaw)) < math.radians(8)
+            if (near and turned) or self.t_phase > 100:
+                self._go("descend")
+            return np.append(self._move(tgt), CLOSED)
+        if self.phase == "descend":
+            if np.linalg.norm(self.push_start - eef) < 0.005 or self._stuck() or self.t_phase > 40:
+                self._go("push")
+            return np.append(self._move(self.push_start, vmax=0.6), CLOSED)
+        if self.phase == "push":  # along the line, the hand kept behind the object's centre
+            left = goal_xy - o[:2]
+            dist = float(np.linalg.norm(left))
+            dirn = self.push_dir
+            if dist < PUSH_TOL or float(left @ dirn) < 0.0:
+                self._go("retreat")
+                return np.append(self._move(eef), CLOSED)
+            moved = float(np.linalg.norm(o[:2] - self.push_from))
+            side = float((eef[:2] - o[:2]) @ np.array([-dirn[1], dirn[0]]))
+            if moved > REPUSH or abs(side) > 0.025 or (self.t_phase > 20 and self._stuck(window=10, eps=0.002)):
+                self.log.append(f"{self.steps}:repush(moved={moved:.3f},side={side:.3f})")
+                self.phase, self.t_phase = "lift", 0
+                return np.append(self._move(eef + np.array([0.0, 0.0, 0.03])), CLOSED)
+            contact = o[:2] + dirn * (self.push_lead + 0.004)
+            step = min(float(left @ dirn), 0.04)
+            tgt = np.array([*(contact + dirn * step), self.push_z])
+            return np.append(self._move(tgt, vmax=0.5), CLOSED)
+        if self.phase == "lift":  # up off the object before the next line
+            if eef[2] > self.push_z + 0.03 or self.t_phase > 15:
+                self._planned = False
+            return np.append(self._move(np.array([eef[0], eef[1], self.push_z + 0.04]), vmax=0.6), CLOSED)
+        if self.phase == "retreat":
+            if self.t_phase == 1:
+                self.hold_at = eef + np.array([0.0, 0.0, 0.08])
+            if np.linalg.norm(self.hold_at - eef) < 0.01:
+                self._go("hold")
+            return np.append(self._move(self.hold_at, vmax=0.6), CLOSED)
+        if self.hold_at is None:
+            self.hold_at = eef.copy()
+        return np.append(self._move(self.hold_at), CLOSED)
 
     def _retry(self, why: str) -> np.ndarray:
         """Open and plan again from here (the route up and over comes with the plan), at most ``MAX_TRIES`` tries;
