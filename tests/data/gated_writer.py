@@ -36,7 +36,8 @@ def start_gated_writer(root: Path, gate: Path, seed: int, T: int, timeout_s: flo
     """Start `append_gated` and return once it is writing inside its temporary directory. A writer that exits first
     fails the test with its exit code; a machine too loaded to start a process in `timeout_s` fails it by name."""
     gate.mkdir(parents=True, exist_ok=True)
-    p = mp.get_context("spawn").Process(target=append_gated, args=(str(root), str(gate), seed, T))
+    # daemon: a test that fails before it releases or kills the writer does not leave pytest waiting on it at exit
+    p = mp.get_context("spawn").Process(target=append_gated, args=(str(root), str(gate), seed, T), daemon=True)
     p.start()
     deadline = time.time() + timeout_s
     while not (gate / STARTED).exists():

@@ -290,7 +290,7 @@ class Pipeline:
         side with one thread each finish sooner than one after the other with two. Each finished variant leaves its
         marker as it ends; a re-run resumes the unfinished ones from their checkpoints. A worker that would idle
         while the other variants still train evaluates a finished variant instead, one eval / cue-swap unit at a time
-        (one thread, the same markers and files as ``run_units``): in the default run no_memory finishes ~3 min
+        (one thread, the same markers and files as ``run_units``): in the default run no_memory finishes ~1.5 min
         before himem.
         """
         import multiprocessing as mp
