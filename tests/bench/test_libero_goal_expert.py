@@ -2,18 +2,14 @@
 it drives drawers and knobs to, and (in the LIBERO venv) two tasks of different kinds solved from init state 0."""
 
 import json
-import os
 import subprocess
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from test_libero_experts import ENV_PY, _env  # tests/bench is on sys.path under pytest
 
 from himem.envclients import libero_expert as X
-
-ROOT = Path(__file__).resolve().parents[2]
-ENV_PY = ROOT / ".venv-libero" / "bin" / "python"
 
 # object_sites_dict of LIBERO-Goal's scene, as LIBERO builds it: the cabinet's drawer regions move on their slides
 SITES = {"wooden_cabinet_1_top_region": SimpleNamespace(parent_name="wooden_cabinet_1", joints=["wooden_cabinet_1_top_level"]),
@@ -83,11 +79,6 @@ def test_an_articulation_is_driven_inside_the_predicates_range():
     assert knob.want(data) == pytest.approx(0.8)
     data.qpos[:] = [-0.15, 0.6, 0.0]
     assert drawer.holds(data) and knob.holds(data) and drawer.want(data) == pytest.approx(-0.15)
-
-
-def _env():
-    return dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore",
-                PYTHONPATH=os.pathsep.join([str(ROOT / "src"), *filter(None, [os.environ.get("PYTHONPATH")])]))
 
 
 @pytest.mark.slow

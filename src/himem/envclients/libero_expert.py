@@ -811,7 +811,11 @@ class PickPlaceExpert:
             if np.linalg.norm(self.hold_at - eef) < 0.01:
                 self._go("hold")
             return np.append(self._move(self.hold_at, vmax=0.6), OPEN)
-        if self.k + 1 < len(self.goals):  # hold: or on to the next goal
+        return self._hold_or_next(eef)
+
+    def _hold_or_next(self, eef: np.ndarray, done: bool = True) -> np.ndarray:
+        """The "hold" phase: on to the next goal once this one is done, else keep the hand where it stopped."""
+        if self.k + 1 < len(self.goals) and done:
             self._next_goal()
             return np.append(self._move(eef), OPEN)
         if self.hold_at is None:
@@ -976,12 +980,7 @@ class PickPlaceExpert:
                     self._go("hold")
                     self.hold_at = eef.copy()
             return np.append(self._move(wp, vmax=0.6), OPEN)
-        if self.k + 1 < len(self.goals) and done:  # hold: or on to the next goal
-            self._next_goal()
-            return np.append(self._move(eef), OPEN)
-        if self.hold_at is None:
-            self.hold_at = eef.copy()
-        return np.append(self._move(self.hold_at), OPEN)
+        return self._hold_or_next(eef, done)
 
     def _retry_articulation(self, why: str) -> np.ndarray:
         """Open, back off and plan again (``MAX_TRIES`` tries); then hold."""
