@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> dict:
     from himem.config.base import from_dict
     from himem.data.store import atomic_write_text
     from himem.eval.runner import evaluate
-    from himem.quickstart.ablations import train_variant
+    from himem.quickstart.ablations import _share, train_variant
     from himem.train.checkpoint import resolve_checkpoint
 
     run = a.qs_dir / "run"
@@ -49,9 +49,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = a.qs_dir / "probes" / a.label
     prun = out / "run"
     prun.mkdir(parents=True, exist_ok=True)
-    for name in SHARED:
-        if not (prun / name).exists():
-            (prun / name).symlink_to((run / name).resolve(), target_is_directory=True)
+    _share(run, prun, SHARED)  # the run's Stage I and II artifacts and caches, linked, only read
 
     torch.set_flush_denormal(True)  # as the quickstart's workers
     torch.set_num_threads(1)

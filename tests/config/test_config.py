@@ -56,8 +56,8 @@ QUICKSTART_OVERRIDES_BEFORE_THE_PRESET = [
 ]
 
 
-# What the quickstart preset has changed since: the Stage III budget for a 15-minute quickstart (docs/stage3.md,
-# twenty-fifth and thirty-first sessions)
+# What the quickstart preset has changed since: its Stage III budget (docs/stage3.md, "Where the cpu and quickstart
+# settings come from")
 QUICKSTART_CHANGES_SINCE = ["train3.steps=1000", "train3.lr=1e-3", "memory.fixed_point_iters=2",
                             "memory.teacher_warmup_steps=200"]
 

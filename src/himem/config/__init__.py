@@ -151,8 +151,8 @@ def _quickstart() -> HiMemConfig:
     """``himem quickstart``'s experiment: the cpu preset on 32 px frames, Stage III on whole episodes, and a step budget
     that fits the whole quickstart in about 15 min on 2 CPU cores: short Stage I and II, and most of the time in
     Stage III, where the memory tasks are learned. Stage III takes 1000 steps (the first 200 teacher-forced) at twice
-    the cpu preset's learning rate, with 2 fixed-point passes after the warmup (how each number was chosen: docs/stage3.md "Where the cpu and
-    quickstart settings come from").
+    the cpu preset's learning rate, with 2 fixed-point passes after the warmup (how each number was chosen:
+    docs/stage3.md "Where the cpu and quickstart settings come from").
 
     Throughput on 2 cores of an Intel Xeon (denormals flushed, 200 noisy demonstrations per task, observe_and_pick_up
     600): Stage I ~11 it/s (B=32), Stage II pretraining ~5 it/s (B=32), Stage III ~5 it/s teacher-forced and ~3.8 it/s

@@ -63,8 +63,8 @@ class WindowDataset(Dataset):
 
         ``tail``: None = every item has L rows. An int t = an item ends t rows after its last valid step (at most L
         rows): the rows a batch trimmed to its longest item keeps (``himem.data.collate.trim_collate`` pads the shorter
-        items back, ``EDGE_PADDED`` keys with their last row), so whole-episode items of short episodes are not padded to the store's longest
-        one and converted to floats only to be cut off again."""
+        items back, ``EDGE_PADDED`` keys with their last row), so whole-episode items of short episodes are not padded
+        to the store's longest one and converted to floats only to be cut off again."""
         if length < 1:
             raise DataError(f"WindowDataset: length must be >= 1, got {length}")
         self.store, self.cameras, self.L, self.S = store, list(cameras), int(length), int(image_size)
