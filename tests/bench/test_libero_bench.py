@@ -21,8 +21,8 @@ SOUP = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"suites": ("libero_goal",)}, (r"--suites: 'libero_goal' is not a suite this benchmark collects \(LIBERO's, but "
-                                    r"the scripted expert covers only libero_object, libero_spatial\)")),
+    ({"suites": ("libero_10",)}, (r"--suites: 'libero_10' is not a suite this benchmark collects \(LIBERO's, but "
+                                  r"the scripted expert covers only libero_object, libero_spatial, libero_goal\)")),
     ({"suites": ("libero_objet",)}, r"--suites: 'libero_objet'.*did you mean 'libero_object'"),
     ({"suites": ("libero_object", "libero_object")}, r"--suites: expected distinct suites"),
     ({"tasks": (0, 10)}, r"--tasks: expected distinct task indices 0-9 .*got \[0, 10\]"),
@@ -58,6 +58,23 @@ def test_options_become_the_stages_options_and_a_missing_env_is_named(tmp_path):
     assert "--workers" not in args  # the client's --workers only when asked for
     args = B._eval_args(B.LiberoOptions(out=tmp_path, eval_workers=3), "libero_object", "expert", tmp_path, 0)
     assert args[args.index("--workers") + 1] == "3" and "--max-steps" not in args
+
+
+def test_a_task_the_expert_gave_too_few_demonstrations_is_named_with_the_tasks_that_leave_it_out(tmp_path):
+    summary = tmp_path / "summary.json"
+    tasks = {f"goal_task_{t}": {"task": t, "episodes": 20, "attempts": 21} for t in range(10)}
+    tasks["goal_task_5"] = {"task": 5, "episodes": 0, "attempts": 40}
+    summary.write_text(json.dumps({"suite": "libero_goal", "tasks": tasks}))
+    goal = B.LiberoOptions(out=tmp_path, suites=("libero_goal",))
+    assert goal.suites == ("libero_goal",)
+    with pytest.raises(DataError, match=r"libero_goal task 5 \(goal_task_5\) has 0 demonstrations after 40 attempts.*"
+                                        r"expected >= 2.*run libero_goal with --tasks 0,1,2,3,4,6,7,8,9, in its own --out"):
+        B.check_demonstrations(goal, {"libero_goal": summary})
+    B.check_demonstrations(B.LiberoOptions(out=tmp_path, suites=("libero_goal",), tasks=(0, 4, 9)), {"libero_goal": summary})
+    with pytest.raises(DataError, match=r"task 5 .* leave libero_goal out of --suites"):
+        B.check_demonstrations(B.LiberoOptions(out=tmp_path, suites=("libero_goal",), tasks=(5,)), {"libero_goal": summary})
+    assert B.LiberoOptions(out=tmp_path).suites == ("libero_object", "libero_spatial")  # the default: no Goal
+    assert "300 (goal)" in B.PROTOCOL
 
 
 def test_the_cli_refuses_bad_values_before_any_step(tmp_path, capsys):

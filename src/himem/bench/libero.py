@@ -1,4 +1,4 @@
-"""``himem bench libero --out DIR``: LIBERO-Object and LIBERO-Spatial end to end from scripted demonstrations, resumable.
+"""``himem bench libero --out DIR``: LIBERO-Object, -Spatial and -Goal end to end from scripted demonstrations, resumable.
 
     DIR/demos/<suite> (npz per demonstration, written by the LIBERO venv) -> DIR/data (our store) -> DIR/run/{flow,
     stage1, latents, stage2, stage3, stage3_no_memory} -> DIR/eval/<policy>/<suite>/episodes.jsonl ->
@@ -136,7 +136,10 @@ def import_demos(demos: Path, store_dir: Path) -> dict[str, int]:
 # ("the alphabet soup") or by where it stands ("the black bowl next to the plate").
 LIBERO_OVERRIDES = ["data.cameras=agentview,wrist", "subgoal.gripper_dims=6", "subgoal.position_dims=0,1,2",
                     "policy.ground_steps=0", "policy.ground_colour_weight=0", "policy.ground_freeze=false"]
-SUITES = ("libero_object", "libero_spatial")  # the suites the scripted expert covers (collect)
+SUITES = ("libero_object", "libero_spatial", "libero_goal")  # the suites the scripted expert covers (collect)
+DEFAULT_SUITES = ("libero_object", "libero_spatial")  # every task of these has expert demonstrations; LIBERO-Goal's push
+#                                                    task (5) has none (docs/libero.md), so Goal runs with --tasks
+MIN_DEMOS = 2  # per task: the stages hold some demonstrations out
 PAPER_ORDER = ("libero_spatial", "libero_object", "libero_goal", "libero_10")  # the paper's table, left to right
 SUITE_LABELS = {"libero_spatial": "LIBERO-Spatial", "libero_object": "LIBERO-Object", "libero_goal": "LIBERO-Goal",
                 "libero_10": "LIBERO-Long"}
@@ -147,14 +150,15 @@ DEFAULT_VARIANTS = ("himem", "no_memory")
 PLUS_LEVELS = (1, 2, 3)  # LIBERO-Plus's levels as the client grades them (docs/libero_plus.md)
 LABELS = {"expert": "scripted expert", "himem": "HiMem-WAM", "no_memory": "w/o memory", "no_stage2": "w/o Stage II"}
 PROTOCOL = ("LIBERO's (openpi's example): task order 0, episode i from the task's shipped init state i, numpy seeded "
-            "7000 + i, 10 no-op settle steps, at most 220 (spatial) / 280 (object) policy steps, success as the env's "
+            "7000 + i, 10 no-op settle steps, at most 220 (spatial) / 280 (object) / 300 (goal) policy steps, success as the "
+            "env's "
             "done (the BDDL goal), which ends the episode")
 
 
 @dataclass
 class LiberoOptions:
     out: Path
-    suites: tuple[str, ...] = SUITES
+    suites: tuple[str, ...] = DEFAULT_SUITES
     tasks: tuple[int, ...] = tuple(range(TASKS_PER_SUITE))  # task indices of every suite (LIBERO's task order 0)
     episodes: int = 20  # successful scripted-expert demonstrations per task (collect --episodes)
     eval_episodes: int = 10  # per task and policy, episode i from init state i (the protocol's: 50)
@@ -190,8 +194,9 @@ class LiberoOptions:
         if not self.tasks or len(set(self.tasks)) != len(self.tasks) or not all(0 <= t < TASKS_PER_SUITE for t in self.tasks):
             raise ConfigError(f"--tasks: expected distinct task indices 0-{TASKS_PER_SUITE - 1} (each suite has "
                               f"{TASKS_PER_SUITE}) or 'all', got {list(self.tasks)}")
-        if self.episodes < 2:
-            raise ConfigError(f"--episodes: expected >= 2 demonstrations per task (the stages hold some out), got {self.episodes}")
+        if self.episodes < MIN_DEMOS:
+            raise ConfigError(f"--episodes: expected >= {MIN_DEMOS} demonstrations per task (the stages hold some out), "
+                              f"got {self.episodes}")
         if not 1 <= self.eval_episodes <= INIT_STATES:
             raise ConfigError(f"--eval-episodes: expected 1-{INIT_STATES} (episode i starts from init state i; each task "
                               f"ships {INIT_STATES}, the protocol runs all), got {self.eval_episodes}")
@@ -494,6 +499,7 @@ def run(opts: LiberoOptions) -> Path:
     demos = {s: out / "demos" / s for s in opts.suites}
     _side_by_side(p, opts, {f"collect_{s}": (_collect, (opts, s, str(demos[s]))) for s in opts.suites})
     p.step("import_demos", lambda: {s: import_demos(demos[s], p.data) for s in opts.suites})
+    check_demonstrations(opts, {s: demos[s] / "summary.json" for s in opts.suites})
     p.flow()
     p.stage1()
     p.stage2()
@@ -530,6 +536,22 @@ def run(opts: LiberoOptions) -> Path:
         _say(f"published {', '.join(map(str, publish(out, results)))}")
     _say(f"report: {report}")
     return report
+
+
+def check_demonstrations(opts: LiberoOptions, summaries: dict[str, Path]) -> None:
+    """Every task asked for has at least ``MIN_DEMOS`` demonstrations in its suite's collection summary; otherwise a
+    DataError names the suite, the task, what the expert managed, and the ``--tasks`` that leaves it out."""
+    for s, path in summaries.items():
+        per = {int(v["task"]): (name, v) for name, v in json.loads(Path(path).read_text())["tasks"].items()}
+        short = [t for t in opts.tasks if t not in per or per[t][1]["episodes"] < MIN_DEMOS]
+        if short:
+            t = short[0]
+            name, v = per.get(t, (f"task {t}", {"episodes": 0, "attempts": 0}))
+            keep = ",".join(str(x) for x in opts.tasks if x not in short)
+            fix = f"run {s} with --tasks {keep}" if keep else f"leave {s} out of --suites"
+            raise DataError(f"{path}: {s} task {t} ({name}) has {v['episodes']} demonstrations after {v['attempts']} "
+                            f"attempts of the scripted expert, expected >= {MIN_DEMOS} (docs/libero.md lists the expert's "
+                            f"success per task); {fix}, in its own --out")
 
 
 def _marker_stands(p, name: str, complete: Callable[[Path], bool]) -> bool:

@@ -32,11 +32,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     mw.add_argument("--budget-scale", type=float, default=1.0, help="multiply every stage's training steps")
     mw.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for all stages")
 
-    li = sub.add_parser("libero", help="LIBERO-Object and LIBERO-Spatial: scripted-expert demonstrations, every stage and "
+    li = sub.add_parser("libero", help="LIBERO-Object, -Spatial and -Goal: scripted-expert demonstrations, every stage and "
                                        "the served evaluation under LIBERO's protocol, from its own environment "
                                        "(make env-libero)")
     li.add_argument("--out", default="runs/libero", help="output directory (re-run the same command to resume)")
-    li.add_argument("--suites", default="libero_object,libero_spatial", help="comma list of libero_object, libero_spatial")
+    li.add_argument("--suites", default="libero_object,libero_spatial",
+                    help="comma list of libero_object, libero_spatial, libero_goal (Goal's push task 5 has no expert "
+                         "demonstrations: run Goal with --tasks 0,1,2,3,4,6,7,8,9)")
     li.add_argument("--tasks", default="all", help="'all' or a comma list of task indices 0-9, the same in every suite")
     li.add_argument("--episodes", type=int, default=20, help="scripted-expert demonstrations per task")
     li.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per task and policy (protocol: 50)")
