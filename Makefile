@@ -79,8 +79,9 @@ env-libero-ray: env-libero
 # served policy, one scripted-expert demonstration, evaluation over worker processes and a two-worker Ray cluster, a
 # tiny himem bench libero and its resume, the LIBERO-Plus perturbations)
 test-libero: install-test env-libero-ray
-	$(PY) -m pytest -q -m libero tests/bench/test_libero.py tests/bench/test_libero_experts.py tests/bench/test_libero_goal_expert.py tests/bench/test_libero_scale.py \
-		tests/bench/test_libero_bench.py tests/bench/test_libero_plus.py tests/data/test_hdf5.py
+	$(PY) -m pytest -q -m libero tests/bench/test_libero.py tests/bench/test_libero_experts.py tests/bench/test_libero_goal_expert.py \
+		tests/bench/test_libero_10_expert.py tests/bench/test_libero_scale.py tests/bench/test_libero_bench.py \
+		tests/bench/test_libero_plus.py tests/data/test_hdf5.py
 
 # LIBERO-Object and LIBERO-Spatial end to end from scripted demonstrations (docs/libero.md); re-run after a kill to resume
 bench-libero: install env-libero

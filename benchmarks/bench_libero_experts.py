@@ -3,6 +3,7 @@
     .venv-libero/bin/python benchmarks/bench_libero_experts.py [--episodes 10] [--suites libero_object,libero_spatial]
         [--collect 3] [--out runs/libero-experts]
     .venv-libero/bin/python benchmarks/bench_libero_experts.py --suites libero_goal --episodes 10 --collect 0
+    .venv-libero/bin/python benchmarks/bench_libero_experts.py --suites libero_10 --episodes 10 --collect 0
 
 Runs in the LIBERO venv (``make env-libero``), one simulator process (this one) at a time. For each suite it runs the
 client's ``eval --policy expert`` on every task: the eval's protocol exactly (episode i from the task's shipped init
@@ -12,7 +13,10 @@ frames (the expert reads the simulator's state). ``--episodes`` per task: the fi
 reports their cost. Resumable (the eval's log and the collection's files are kept under ``--out``). Prints a table and
 writes ``benchmarks/results/libero_experts.json``, or, for ``--suites libero_goal`` alone,
 ``benchmarks/results/libero_experts_goal.json`` (LIBERO-Goal's tasks: drawers, the stove's knob, a push and
-pick-and-place onto fixtures; ``collect`` does not record them).
+pick-and-place onto fixtures; their collection is not timed here), or, for ``--suites libero_10`` alone,
+``benchmarks/results/libero_experts_10.json`` (LIBERO-10's two-step tasks). The eval runs one task at a time: a task
+whose goal the expert refuses (``ExpertError``, at the task's first episode) is recorded with the refusal, 0 of its
+episodes, and the other tasks go on.
 """
 
 from __future__ import annotations
@@ -33,14 +37,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_libero_step import _machine
 
 from himem.envclients import libero as L
+from himem.envclients.libero_expert import ExpertError
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITES = ("libero_object", "libero_spatial")
 RESULTS = ROOT / "benchmarks" / "results"
+OWN_RESULT = {"libero_goal": "libero_experts_goal.json", "libero_10": "libero_experts_10.json"}  # a suite run alone
 
 
-def per_task(log: Path, suite: str, names: list[str], episodes: int) -> dict[str, dict]:
-    """Per task of ``suite``: episodes, successes, rate, mean steps (all episodes, and the successful ones)."""
+def per_task(log: Path, suite: str, names: list[str], episodes: int, refused: dict[int, str] | None = None) -> dict[str, dict]:
+    """Per task of ``suite``: episodes, successes, rate, mean steps (all episodes, and the successful ones); a task in
+    ``refused`` (task -> the expert's refusal): its episodes all failed, unrun, with the refusal."""
+    refused = refused or {}
     rows: dict[tuple[int, int], dict] = {}
     for line in log.read_text().splitlines():
         try:
@@ -51,6 +59,11 @@ def per_task(log: Path, suite: str, names: list[str], episodes: int) -> dict[str
             rows[(r["task"], r["episode"])] = r
     out = {}
     for i, name in enumerate(names):
+        if i in refused:
+            out[name] = {"task": i, "episodes": episodes, "successes": 0, "rate": 0.0, "mean_steps": None,
+                         "mean_steps_success": None, "max_steps": L.MAX_STEPS[suite], "wall_seconds": 0.0,
+                         "failed_episodes": list(range(episodes)), "refused": refused[i]}
+            continue
         rs = [rows[(i, e)] for e in range(episodes) if (i, e) in rows]
         if len(rs) < episodes:
             raise SystemExit(f"{log}: {suite} task {i} has {len(rs)} of {episodes} episodes; re-run to finish them")
@@ -70,13 +83,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--collect", type=int, default=3, help="demonstrations of each suite's task 0 to time (0: none)")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "libero-experts", help="the runs' logs and files")
     ap.add_argument("--result", type=Path, default=None,
-                    help="default: benchmarks/results/libero_experts.json (libero_experts_goal.json for libero_goal alone)")
+                    help="default: benchmarks/results/libero_experts.json (libero_experts_goal.json for libero_goal "
+                         "alone, libero_experts_10.json for libero_10 alone)")
     args = ap.parse_args(argv)
     suites = [L.parse_suite(x.strip()) for x in args.suites.split(",") if x.strip()]
     if args.result is None:
-        args.result = RESULTS / ("libero_experts_goal.json" if suites == ["libero_goal"] else "libero_experts.json")
-    if args.collect and "libero_goal" in suites:
-        raise SystemExit("--collect: collect records LIBERO-Object and LIBERO-Spatial only; give --collect 0 with libero_goal")
+        args.result = RESULTS / (OWN_RESULT.get(suites[0], "libero_experts.json") if len(suites) == 1 else "libero_experts.json")
+    for suite in suites:
+        if args.collect and suite in OWN_RESULT:
+            raise SystemExit(f"--collect: this script times the collection of LIBERO-Object and LIBERO-Spatial only; give --collect 0 with {suite}")
     machine = _machine()
     t_all = time.time()
     result = {"what": "scripted-expert success under the eval's protocol (eval --policy expert) and the cost of "
@@ -90,7 +105,15 @@ def main(argv: list[str] | None = None) -> int:
         log_path = out / "episodes.jsonl"
         before = len(L.read_done(log_path))
         c0, w0 = time.process_time(), time.time()
-        log = L.evaluate("expert", suite, None, args.episodes, out, videos=0, progress=True)
+        names = L.Suite(suite).names
+        refused: dict[int, str] = {}
+        for i in range(len(names)):  # one task at a time, so that a refused task leaves the others to run
+            try:
+                log = L.evaluate("expert", suite, str(i), args.episodes, out, videos=0, progress=True)
+            except ExpertError as e:
+                refused[i] = str(e)
+                print(f"\n[{suite} task {i}] refused: {e}", file=sys.stderr)
+        log = out / "episodes.jsonl"
         cpu, wall = time.process_time() - c0, time.time() - w0
         # every invocation's CPU, so a resumed measurement reports what all its episodes cost
         ledger = out / "runs.json"
@@ -101,8 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             tmp = ledger.with_name(".runs.json.tmp")
             tmp.write_text(json.dumps(runs, indent=2))
             os.replace(tmp, ledger)
-        names = L.Suite(suite).names
-        tasks = per_task(log, suite, names, args.episodes)
+        tasks = per_task(log, suite, names, args.episodes, refused)
         n = sum(t["episodes"] for t in tasks.values())
         k = sum(t["successes"] for t in tasks.values())
         result["suites"][suite] = {"tasks": tasks, "episodes": n, "successes": k, "rate": k / n,
@@ -133,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{suite}: {r['successes']}/{r['episodes']} ({100 * r['rate']:.0f}%), {r['cpu_seconds']:.0f} s CPU")
         print("| task | episodes | successes | rate | mean steps |\n|---|---:|---:|---:|---:|")
         for name, t in r["tasks"].items():
-            print(f"| {t['task']}: {name} | {t['episodes']} | {t['successes']} | {100 * t['rate']:.0f}% | {t['mean_steps']:.0f} |")
+            steps = "refused" if t.get("refused") else f"{t['mean_steps']:.0f}"
+            print(f"| {t['task']}: {name} | {t['episodes']} | {t['successes']} | {100 * t['rate']:.0f}% | {steps} |")
     for suite, c in result["collection"].items():
         print(f"collect {suite} task 0 at 64 px: {c['cpu_seconds_per_attempt']:.1f} s CPU per attempt, "
               f"{c['mean_recorded_steps']:.0f} steps, {c['mb_per_episode']:.2f} MB")

@@ -44,11 +44,11 @@ def test_libero_goal_predicates_become_an_ordered_goal_list():
         == [X.Goal("on", "wine_bottle_1", "wine_rack_1", "wine_rack_1_top_region")]
     assert parse([["on", "cream_cheese_1", "akita_black_bowl_1"]], ["cream_cheese_1"], "Put the cream cheese on the bowl") \
         == [X.Goal("on", "cream_cheese_1", "akita_black_bowl_1", None)]
-    # a table region belongs to no object: pushed onto, when the instruction says push
+    # a table region belongs to no object: pushed onto, when the instruction says push, else placed onto
     assert parse([["on", "plate_1", "main_table_stove_front_region"]], ["plate_1"], "Push the plate to the front of the stove") \
         == [X.Goal("push", "plate_1", None, "main_table_stove_front_region")]
-    with pytest.raises(X.ExpertError, match=r"task t: goal region 'main_table_stove_front_region' .* belongs to no object"):
-        parse([["on", "plate_1", "main_table_stove_front_region"]], ["plate_1"], "Put the plate in front of the stove")
+    assert parse([["on", "plate_1", "main_table_stove_front_region"]], ["plate_1"], "Put the plate in front of the stove") \
+        == [X.Goal("on", "plate_1", None, "main_table_stove_front_region")]
     assert parse([["turnon", "flat_stove_1"]], ["flat_stove_1"], "Turn on the stove") == \
         [X.Goal("turnon", "flat_stove_1", None, None, ("flat_stove_1_button",))]
     # And goals run in order; the first object moved must lead obj_of_interest

@@ -1,17 +1,21 @@
 """A scripted expert for LIBERO from privileged simulator state (numpy only; no LIBERO import).
 
 It solves the tasks whose goal predicates it has a skill for, in the order of the BDDL goal (LIBERO flattens
-``(And ...)`` into a list; ``parse_goal``): ``(In obj region)`` and ``(On obj target)`` by pick and place, the target
-an object (LIBERO-Spatial's ``(On akita_black_bowl_1 plate_1)``) or a region site of an object or fixture
-(LIBERO-Object's ``basket_1_contain_region``, LIBERO-Goal's ``flat_stove_1_cook_region``,
-``wooden_cabinet_1_top_side``, ``wine_rack_1_top_region``); ``(Open drawer-region)`` by pinching the drawer's handle
-and pulling along its slide (an ``In`` whose region is a drawer's opens that drawer first); ``(TurnOn fixture)`` by
+``(And ...)`` into a list; ``parse_goal``), one goal after the other (LIBERO-10's two-step tasks): ``(In obj region)``
+and ``(On obj target)`` by pick and place, the target an object (LIBERO-Spatial's ``(On akita_black_bowl_1
+plate_1)``), a region site of an object or fixture (LIBERO-Object's ``basket_1_contain_region``, LIBERO-Goal's
+``flat_stove_1_cook_region``, ``wooden_cabinet_1_top_side``, ``wine_rack_1_top_region``) or a table region
+(LIBERO-10's ``living_room_table_plate_right_region``); several objects onto one region site each go to their own
+slot (LIBERO-10's two moka pots on the stove); ``(Open drawer-region)`` by pinching the drawer's handle and pulling
+along its slide (an ``In`` whose region is a drawer's opens that drawer first); ``(Close drawer-region)`` by pushing
+the handle along the slide with the closed fingers, after whatever goes into the drawer; ``(TurnOn fixture)`` by
 grasping the knob's grip and turning the wrist about the knob's axis; an ``On`` onto a table region, when the
 instruction says push, by pushing the object along the table (LIBERO-Goal's plate; this one does not yet reach the
-region, docs/libero.md). Anything else (LIBERO-10's ``Close``, ``TurnOff``) is an ``ExpertError`` naming the task and
-the predicate. Joint axes, ranges and site positions come from the model each episode; the predicate's own test
-(LIBERO's fixture's ``is_open`` / ``turn_on``, and its ``default_open_ranges`` / ``default_turnon_ranges``) says when
-a drawer is open and a knob on. What it reads, every step, from the
+region, docs/libero.md). Anything else (``TurnOff``, ``Close`` of a hinged door such as LIBERO-10's microwave) is an
+``ExpertError`` naming the task and the predicate, raised when the expert is built; so is an object it has no grasp
+for. Joint axes, ranges and site positions come from the model each episode; the predicate's own test (LIBERO's
+fixture's ``is_open`` / ``is_close`` / ``turn_on``, and its ``default_open_ranges`` / ``default_close_ranges`` /
+``default_turnon_ranges``) says when a drawer is open or shut and a knob on. What it reads, every step, from the
 simulator (``env.sim.data`` through the client's ``LiberoEnv``): the pose of every collision geom of every LIBERO
 object and fixture (their bodies come from the env's ``objects_dict`` / ``fixtures_dict`` and ``obj_body_id``), the
 grip site's pose (the frame robosuite's OSC controller moves), the finger joints and the goal's joints. It writes
@@ -30,10 +34,15 @@ drops on the way sends it back to plan again from where the hand is (``MAX_TRIES
 **Where it grasps.** An object narrow enough for the fingers (at most ``MAX_GRASP_WIDTH`` across, between the
 fingers' reach) is grasped at its centre across a direction where it is narrow (boxes across their short side),
 as deep as the hand allows (tall bottles: the top 3 cm) or with the fingertips just above its support (flat boxes).
-A wider one (LIBERO's bowls, 10.7 cm across) is grasped by its rim: the grasp point on the wall, the fingers
+A wider one with a knob on its top (what lies within ``KNOB_DEPTH`` of its top at most ``KNOB_WIDTH`` across:
+LIBERO-10's lidded moka pots, 8 cm across, 68 g) is grasped by the knob, the fingertips just over the rest of it.
+A wider one without (LIBERO's bowls, 10.7 cm across) is grasped by its rim: the grasp point on the wall, the fingers
 closing across it, one inside the bowl and one outside. Candidates (directions every 10 / 15 degrees, finger
 openings ``OPENINGS``) are ranked by: the descent passes through no other geom, the arm is not stretched past
-``MAX_REACH``, the most room to spare, the widest opening, the least wrist turn. A grasp far from the shoulder is
+``MAX_REACH``, the most room to spare, the widest opening, the least wrist turn. An object going into a drawer whose
+best grasp would, over the region's centre, leave it above the region (the hand over the cabinet's overhang:
+LIBERO-10's bottom drawer) is taken by the grasp whose hand comes lowest there instead (the same ranking, that height
+second), and released where in the region the hand comes lowest. A grasp far from the shoulder is
 made with the fingers tipped up to 30 degrees away from it, which keeps the arm out of its stretched singularity.
 
 **Safe heights.** The hand (21 cm long along the closing axis), the fingers and the carried object are rasterized
@@ -80,16 +89,19 @@ R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 MAX_REACH = 0.66  # shoulder (link 2) to wrist (link 6) beyond which the fingers are tipped; the arm is straight at 0.72
 TILTS = tuple(math.radians(d) for d in (0, 10, 20, 30))
 PHASES = ("approach", "descend", "close", "slide", "carry", "release", "retreat", "hold")  # pick and place, in order
-# expert.phase of the other goals: a drawer reach, insert, close, pull; a knob approach, descend, grip, twist (both
-# then release, retreat, hold); a push approach, descend, push (lift between lines), retreat, hold
+# expert.phase of the other goals: a drawer reach, insert, close, pull (a drawer shut: the same, "close" one step, the
+# fingers closed throughout); a knob approach, descend, grip, twist (both then release, retreat, hold); a push
+# approach, descend, push (lift between lines), retreat, hold
 MAX_TRIES = 3
 PINCH_TIP = math.radians(20)  # a drawer's handle is pinched with the fingers this far below horizontal
 PRE_PULL = 0.07  # the hand lines up this far in front of a drawer's handle before it moves in
+PUSH_TIP = math.radians(35)  # a drawer is pushed shut with the fingers this far from vertical, toward the drawer
 GRIP_DEPTH = 0.025  # a knob's grip: its points within this of its top
 OPEN_SHORT = 0.01  # a drawer opened for an In goal stops this short of its open range (metres)
 PUSH_TOL = 0.008  # a push ends with the object's centre this close to the region's
 REPUSH = 0.05  # a push is planned again after the object has moved this far
 RIM_MIN = 0.006  # a dish's rim stands this far over its floor, or more (LIBERO's plate: 1 cm)
+KNOB_DEPTH, KNOB_WIDTH = 0.015, 0.03  # a knob on an object's top: what lies within 1.5 cm of its top, at most 3 cm across
 
 
 class ExpertError(RuntimeError):
@@ -97,33 +109,36 @@ class ExpertError(RuntimeError):
 
 
 PICK_KINDS = ("in", "on")  # the goals done by pick and place
-SUPPORTED = "(In obj region), (On obj target), (Open drawer-region), (TurnOn knob-fixture)"
+ARTICULATED = ("open", "close", "turnon")  # the goals done by moving a fixture's joint
+SUPPORTED = "(In obj region), (On obj target), (Open drawer-region), (Close drawer-region), (TurnOn knob-fixture)"
 
 
 @dataclass(frozen=True)
 class Goal:
     """One step of the task, from a BDDL goal predicate. ``kind``: "in" (into a region site), "on" (onto an object,
-    or onto a region site), "push" (an object slid onto a table region), "open" (a drawer pulled open), "turnon"
-    (a knob turned)."""
+    or onto a region site), "push" (an object slid onto a table region), "open" (a drawer pulled open), "close" (a
+    drawer pushed shut), "turnon" (a knob turned)."""
 
     kind: str
     obj: str  # the object moved ("alphabet_soup_1"), or the fixture worked ("wooden_cabinet_1", "flat_stove_1")
     target: str | None  # the object or fixture it goes into / onto ("basket_1", "plate_1", "flat_stove_1"); None: none
     region: str | None  # the region site ("basket_1_contain_region", "wooden_cabinet_1_middle_region"); None: none
-    joints: tuple[str, ...] = ()  # "open" / "turnon": the joints the predicate reads
+    joints: tuple[str, ...] = ()  # "open" / "close" / "turnon": the joints the predicate reads
 
 
 def parse_goal(parsed_problem: dict[str, Any], sites: dict[str, Any], task: str,
                joints: dict[str, Any] | None = None) -> list[Goal]:
     """The goals of a parsed LIBERO problem (``env.parsed_problem``; ``sites``: ``object_sites_dict``; ``joints``:
-    object / fixture name -> its joint names, for ``TurnOn``), in the order the expert does them.
+    object / fixture name -> its joint names, for ``TurnOn`` and ``Close``), in the order the expert does them.
 
     LIBERO flattens ``(And ...)`` into the list ``goal_state``; each predicate becomes one goal, in order:
     ``["in", obj, region]`` (a region site of an object or fixture; one whose site moves on joints, a drawer's,
-    is opened first: an "open" goal comes before it), ``["on", obj, target]`` (an object, or a region site of a
-    fixture such as ``flat_stove_1_cook_region``; a table region, which belongs to no object, is pushed onto when
-    the instruction says "push"), ``["open", region]`` (a drawer's region site, with the joints it moves on),
-    ``["turnon", fixture]``. The first object moved must be the first of ``obj_of_interest``."""
+    is opened first: an "open" goal comes before it), ``["on", obj, target]`` (an object, or a region site: of a
+    fixture such as ``flat_stove_1_cook_region``, or of the table, which belongs to no object and is pushed onto
+    when the instruction says "push", else placed onto), ``["open", region]`` (a drawer's region site, with the
+    joints it moves on), ``["close", region]`` (the same; it goes after every goal that puts something into that
+    fixture, since LIBERO-10 lists "close the drawer" before "the bowl in the drawer"), ``["turnon", fixture]``.
+    The first object of ``obj_of_interest`` that no goal moves onto or into must be one that a goal moves."""
     goal = [list(map(str, g)) for g in parsed_problem.get("goal_state", [])]
     if not goal:
         raise ExpertError(f"task {task}: no goal predicate; the scripted expert solves {SUPPORTED} goals")
@@ -141,39 +156,52 @@ def parse_goal(parsed_problem: dict[str, Any], sites: dict[str, Any], task: str,
                                       f"sites ({', '.join(sites)})")
                 parent = getattr(sites[where], "parent_name", None)
                 if not parent:
-                    if name == "on" and push:
-                        out.append(Goal("push", obj, None, where))
+                    if name == "on":  # a table region: pushed onto when the instruction says so, else placed onto
+                        out.append(Goal("push" if push else "on", obj, None, where))
                         continue
                     raise ExpertError(f"task {task}: goal region {where!r} of ({' '.join(g)}) belongs to no object (a "
                                       "table region?); the expert places into an object's region, as LIBERO-Object's "
-                                      "basket_1_contain_region, and pushes onto a table region only when the "
-                                      "instruction says push")
+                                      "basket_1_contain_region, and onto (On) a table region")
                 moves = tuple(getattr(sites[where], "joints", None) or ())
                 if name == "in" and moves:  # a drawer's region: the drawer is opened first
                     out.append(Goal("open", str(parent), None, where, moves))
                 out.append(Goal(name, obj, str(parent), where))
             else:
                 out.append(Goal(name, obj, where, None))
+        elif name in ("open", "close") and len(g) == 2 and g[1] in sites:
+            site = sites[g[1]]
+            moves = tuple(getattr(site, "joints", None) or ())
+            if not getattr(site, "parent_name", None) or not moves:
+                raise ExpertError(f"task {task}: goal ({name.capitalize()} {g[1]}): the expert {name}s a drawer named "
+                                  "by its region site (a site of a fixture that moves on a joint, as "
+                                  "wooden_cabinet_1_middle_region)")
+            out.append(Goal(name, str(site.parent_name), None, g[1], moves))
+        elif name == "close" and len(g) == 2 and joints.get(g[1]):  # a fixture by name (LIBERO-10's microwave_1)
+            out.append(Goal("close", g[1], None, None, tuple(joints[g[1]])))
         elif name == "open" and len(g) == 2:
-            site = sites.get(g[1])
-            moves = tuple(getattr(site, "joints", None) or ()) if site is not None else ()
-            if site is None or not getattr(site, "parent_name", None) or not moves:
-                raise ExpertError(f"task {task}: goal (Open {g[1]}): the expert opens a drawer named by its region "
-                                  "site (a site of a fixture that moves on a joint, as wooden_cabinet_1_middle_region)")
-            out.append(Goal("open", str(site.parent_name), None, g[1], moves))
+            raise ExpertError(f"task {task}: goal (Open {g[1]}): the expert opens a drawer named by its region "
+                              "site (a site of a fixture that moves on a joint, as wooden_cabinet_1_middle_region)")
         elif name == "turnon" and len(g) == 2:
             moves = tuple(joints.get(g[1]) or ())
             if not moves:
                 raise ExpertError(f"task {task}: goal (TurnOn {g[1]}): {g[1]!r} has no joint to turn")
             out.append(Goal("turnon", g[1], None, None, moves))
         else:
-            raise ExpertError(f"task {task}: goal predicate ({' '.join(g)}) is not one the scripted expert solves; it "
-                              f"solves {SUPPORTED} goals (LIBERO-Object, LIBERO-Spatial, LIBERO-Goal), not this one")
-    moved = [g for g in out if g.kind in (*PICK_KINDS, "push")]
-    interest = list(parsed_problem.get("obj_of_interest", []))
-    if moved and interest and interest[0] != moved[0].obj:
-        raise ExpertError(f"task {task}: the goal moves {moved[0].obj!r} but obj_of_interest starts with {interest[0]!r}; "
-                          "expected the moved object first, as every LIBERO-Object, -Spatial and -Goal task has it")
+            why = f": {g[1]!r} has no joint to close" if name == "close" and len(g) == 2 else ""
+            raise ExpertError(f"task {task}: goal predicate ({' '.join(g)}) is not one the scripted expert solves{why}; it "
+                              f"solves {SUPPORTED} goals (LIBERO-Object, LIBERO-Spatial, LIBERO-Goal, LIBERO-10), not this one")
+    for c in [g for g in out if g.kind == "close"]:  # shut after whatever goes into the fixture
+        last = max([i for i, g in enumerate(out) if g.kind in PICK_KINDS and g.target == c.obj], default=-1)
+        if last > out.index(c):
+            out.remove(c)
+            out.insert(last, c)
+    moved = [g.obj for g in out if g.kind in (*PICK_KINDS, "push")]
+    targets = {g.target for g in out} | {g.region for g in out}
+    interest = [n for n in parsed_problem.get("obj_of_interest", []) if n not in targets]
+    if moved and interest and interest[0] not in moved:
+        raise ExpertError(f"task {task}: the goal moves {', '.join(map(repr, moved))} but obj_of_interest starts with "
+                          f"{interest[0]!r}; expected an object the goal moves first (after what things go onto), as "
+                          "every LIBERO task has it")
     return out
 
 
@@ -393,9 +421,10 @@ OPEN, CLOSED = -1.0, 1.0
 
 @dataclass
 class Articulation:
-    """The joints an "open" / "turnon" goal moves (a drawer's slide, a knob's hinge), read from the model, and the
-    predicate's own test of them: LIBERO's fixture decides, from a joint's qpos, whether it is open / on
-    (``is_open`` / ``turn_on``; ``WoodenCabinet``: open below -0.14 m, ``FlatStove``: on from 0.5 rad)."""
+    """The joints an "open" / "close" / "turnon" goal moves (a drawer's slide, a knob's hinge), read from the model,
+    and the predicate's own test of them: LIBERO's fixture decides, from a joint's qpos, whether it is open / closed /
+    on (``is_open`` / ``is_close`` / ``turn_on``; ``WoodenCabinet``: open below -0.14 m, ``WhiteCabinet``: closed
+    above 0 m, ``FlatStove``: on from 0.5 rad)."""
 
     joints: list[int]  # joint ids
     qadr: list[int]  # their qpos addresses
@@ -403,30 +432,37 @@ class Articulation:
     slide: bool  # a slide joint (metres) or a hinge (radians)
     lo: float  # the predicate's range of the first joint ("default_open_ranges", "default_turnon_ranges")
     hi: float
-    test: Any  # qpos -> bool: the fixture's is_open / turn_on
+    test: Any  # qpos -> bool: the fixture's is_open / is_close / turn_on
+    every: bool = False  # the predicate holds when every joint passes the test (LIBERO's is_close), else any one
 
     @classmethod
     def of(cls, model, problem, goal: Goal, task: str) -> Articulation:
         fixture = problem.get_object(goal.obj)
-        method, key = ("is_open", "default_open_ranges") if goal.kind == "open" else ("turn_on", "default_turnon_ranges")
+        method, key = {"open": ("is_open", "default_open_ranges"), "close": ("is_close", "default_close_ranges"),
+                       "turnon": ("turn_on", "default_turnon_ranges")}[goal.kind]
         test = getattr(fixture, method, None)
         ranges = list((getattr(fixture, "object_properties", {}) or {}).get("articulation", {}).get(key, []))
         if test is None or len(ranges) != 2:
             raise ExpertError(f"task {task}: goal ({goal.kind} {goal.region or goal.obj}): {goal.obj!r} has no {method} "
-                              f"test with a {key} range; the expert opens drawers and turns knobs that have them")
+                              f"test with a {key} range; the expert opens and closes drawers and turns knobs that have them")
         ids = [model.joint(n).id for n in goal.joints]
         kind = int(model.jnt_type[ids[0]])
         if kind not in (2, 3):  # mjJNT_SLIDE, mjJNT_HINGE
             raise ExpertError(f"task {task}: joint {goal.joints[0]!r} of {goal.obj!r} is neither a slide nor a hinge")
+        if goal.kind == "close" and kind != 2:
+            raise ExpertError(f"task {task}: goal (Close {goal.region or goal.obj}): {goal.joints[0]!r} is a hinge (a "
+                              "door); the expert closes drawers (slides) only")
         return cls(ids, [int(model.jnt_qposadr[j]) for j in ids], int(model.jnt_bodyid[ids[0]]), kind == 2,
-                   float(min(ranges)), float(max(ranges)), test)
+                   float(min(ranges)), float(max(ranges)), test, goal.kind == "close")
 
     def qpos(self, data) -> float:
         return float(data.qpos[self.qadr[0]])
 
     def holds(self, data) -> bool:
-        """The goal's predicate as LIBERO evaluates it: any of the joints in the fixture's range."""
-        return any(bool(self.test(float(data.qpos[a]))) for a in self.qadr)
+        """The goal's predicate as LIBERO evaluates it: any of the joints in the fixture's range (every one, for
+        ``is_close``)."""
+        hold = (bool(self.test(float(data.qpos[a]))) for a in self.qadr)
+        return all(hold) if self.every else any(hold)
 
     def want(self, data, short: bool = False) -> float:
         """Where the expert drives the first joint: past the range's nearer end by half the range, at most 0.3; or,
@@ -471,8 +507,14 @@ class PickPlaceExpert:
         self.site = env.model.site("gripper0_grip_site").id
         self.shoulder_body = env.model.body("robot0_link2").id
         self.wrist_body = env.model.body("robot0_link6").id
-        self.articulations = [Articulation.of(env.model, problem, g, task) if g.kind in ("open", "turnon") else None
+        self.articulations = [Articulation.of(env.model, problem, g, task) if g.kind in ARTICULATED else None
                               for g in self.goals]
+        # an object with no grasp at all (its shape alone decides, not where it stands) is refused here, not mid-episode
+        self.wrist_local = self.eef_rot().T @ (np.array(env.data.xpos[self.wrist_body]) - self.eef())
+        for k, goal in enumerate(self.goals):
+            if goal.kind in PICK_KINDS:
+                self._set_goal(k)
+                self._plan_grasp()
         self.reset()
 
     def _set_goal(self, k: int) -> None:
@@ -517,6 +559,8 @@ class PickPlaceExpert:
         self.yaw, self.tilt = self.yaw_now(), 0.0
         self.reach_dir = np.array([1.0, 0.0])
         self.carry_fp: Footprint | None = None
+        self.release_off = np.zeros(2)  # the object's release point from the region's centre (world xy)
+        self.drawer_room = False  # the grasp was chosen for the room over a drawer's region (``_plan_grasp``)
         self.rot: np.ndarray | None = None  # an orientation other than fingers-down (the drawer's pinch)
         self.waypoints: list[np.ndarray] = []
         self.history: list[np.ndarray] = []
@@ -560,6 +604,18 @@ class PickPlaceExpert:
             if width <= MAX_GRASP_WIDTH:
                 p2 = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
                 cands.append((np.array([p2[0], p2[1], z]), t, width, False))
+        if not cands:  # too wide everywhere: a knob standing out of its top (a lidded pot's), the fingertips over the rest
+            knob = corners[:, 2] > top - KNOB_DEPTH
+            rest = float(corners[~knob, 2].max()) if np.any(~knob) else bottom
+            z = rest - FINGER_BOTTOM + 0.004
+            for deg in range(0, 180, 10):
+                t = math.radians(deg)
+                u, v = np.array([math.cos(t), math.sin(t)]), np.array([-math.sin(t), math.cos(t)])
+                pu, pv = corners[knob, :2] @ u, corners[knob, :2] @ v
+                width = float(pu.max() - pu.min())
+                if width <= KNOB_WIDTH and float(pv.max() - pv.min()) <= KNOB_WIDTH and top - (z + FINGER_BOTTOM) > 0.008:
+                    p2 = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
+                    cands.append((np.array([p2[0], p2[1], z]), t, width, False))
         if not cands:  # too wide everywhere: grasp the rim, the fingers closing across the wall
             z = top - 0.018
             wall = corners[corners[:, 2] > z - 0.01]
@@ -570,6 +626,10 @@ class PickPlaceExpert:
                 p2 = centre[:2] + r * u
                 cands.append((np.array([p2[0], p2[1], z]), t, 0.01, True))
         own = self.scene.points([self.goal.obj])
+        # into a drawer: the grasp whose hand, the object over the region's centre, stays lowest (off the cabinet), if
+        # the best grasp otherwise would leave the object above the region there (its hand over the cabinet's overhang)
+        into = self._region_box() if self._into_drawer() else None
+        low_best = None
         # the descent is checked from 5 cm over its start; after an earlier goal (a drawer opened beside the object,
         # its front wall under the hand) from any height, so a grasp under a part that moved is not taken
         window = 0.05 if self.k == 0 else np.inf
@@ -585,13 +645,26 @@ class PickPlaceExpert:
                     break  # the object itself is under a finger: narrower only gets worse
                 hits, near = (self._hits(f, obstacles, point, yaw, hover + window) for f in (fp, fp.dilated(1)))
                 key = (hits, round(stretch / 0.02), round(near / 20), k, round(abs(_wrap(yaw - now)) / math.radians(20)), width)
+                grasp = Grasp(point, point - centre, yaw, width, rim, hits, top, k)
+                if into is not None:
+                    z, low = fp.under(obstacles, into[0][:2] + (point - centre)[:2], yaw)
+                    need = float(np.max(z - low, initial=0.0))  # the site's height there; the object's bottom under it:
+                    lands = need + 0.012 - (point[2] - bottom) <= into[0][2] + into[1][2]
+                    z, low = fp.dilated().under(obstacles, into[0][:2] + (point - centre)[:2], yaw)  # with the margin
+                    low_key = (hits, round(float(np.max(z - low, initial=0.0)) / 0.01), *key[1:])
+                    if low_best is None or low_key < low_best[0]:
+                        low_best = (low_key, grasp)
                 if best is None or key < best[0]:
-                    best = (key, Grasp(point, point - centre, yaw, width, rim, hits, top, k))
+                    best = (key, grasp, lands if into is not None else True)
                 if near == 0:
                     break  # a wider opening with room to spare beats any narrower one
         if best is None:
-            raise ExpertError(f"{self.goal.obj}: no grasp leaves the fingers clear of the object itself")
-        return best[1]
+            g = self.goal
+            raise ExpertError(f"task {self.task}: goal ({g.kind} {g.obj} {g.region or g.target}): {g.obj!r} has no grasp "
+                              f"that leaves the fingers clear of the object itself (nothing at most {MAX_GRASP_WIDTH} m "
+                              "across at the fingers, no knob on its top and no open rim)")
+        self.drawer_room = not best[2]
+        return best[1] if best[2] else low_best[1]
 
     @staticmethod
     def _hits(fp: Footprint, pts: np.ndarray, point: np.ndarray, yaw: float, top: float) -> int:
@@ -656,10 +729,62 @@ class PickPlaceExpert:
         return fp.points(local).dilated()
 
     def _release_xy(self) -> np.ndarray:
-        """Where the object's centre goes: the target region's centre, or the target object's."""
+        """Where the object's centre goes: the target region's centre (moved by ``release_off`` where the centre has
+        no room), or the target object's."""
         if self.region_site is not None:
-            return np.array(self.env.data.site_xpos[self.region_site])[:2]
+            return np.array(self.env.data.site_xpos[self.region_site])[:2] + self.release_off
         return self.scene.pos(self.goal.target)[:2]
+
+    def _region_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The goal region's centre and half extents in the world, as LIBERO's ``in_box`` takes them."""
+        m, d = self.env.model, self.env.data
+        mat = np.asarray(d.site_xmat[self.region_site]).reshape(3, 3)
+        return np.array(d.site_xpos[self.region_site]), np.abs(mat @ np.asarray(m.site_size[self.region_site]))
+
+    def _slot(self) -> None:
+        """Objects that several goals put onto one region site (LIBERO-10's two moka pots onto the stove) each go to
+        their own slot (``release_off``), spread along the region's longer side 3 cm inside its ends, the first
+        farthest along the side's axis; a region with one object goes to its centre."""
+        same = [i for i, g in enumerate(self.goals) if g.kind == "on" and g.region is not None and g.region == self.goal.region]
+        if len(same) < 2:
+            return
+        _, half = self._region_box()
+        axis = 0 if half[0] >= half[1] else 1
+        self.release_off = np.zeros(2)
+        self.release_off[axis] = (half[axis] - 0.03) * (1.0 - 2.0 * same.index(self.k) / (len(same) - 1))
+        self.log.append(f"slot(off={np.round(self.release_off, 3).tolist()})")
+
+    def _into_drawer(self) -> bool:
+        """The goal puts the object into a drawer's region (one that an "open" goal opens)."""
+        return self.goal.kind == "in" and any(g.kind == "open" and g.region == self.goal.region for g in self.goals)
+
+    def _roomier_release(self, fp: Footprint, obstacles: np.ndarray, z_release: float) -> float:
+        """An object going into a drawer, grasped for the room over the region (``drawer_room``), that the release at
+        the region's centre would leave above the region (the hand over the cabinet's overhang: LIBERO-10's bottom
+        drawer) is released where in the region the hand comes lowest instead, the whole object 5 mm
+        inside it (``release_off``); the release height there."""
+        if not (self._into_drawer() and self.drawer_room):
+            return z_release
+        eef, obj = self.eef(), self.obj()
+        bottom = float(self.scene.corners(self.goal.obj)[:, 2].min()) - eef[2]  # the object's bottom below the site
+        centre, half = self._region_box()
+        if z_release + bottom <= centre[2] + half[2]:
+            return z_release
+        # the object's own extent inside the region (a bowl over the drawer's side wall would land on it, tilted)
+        ext = np.abs(self.scene.corners(self.goal.obj)[:, :2] - obj[:2]).max(axis=0)
+        room = np.maximum(half[:2] - ext - 0.005, 0.0)
+        best = None
+        for dx in np.linspace(-room[0], room[0], 2 * math.ceil(room[0] / 0.01) + 1):
+            for dy in np.linspace(-room[1], room[1], 2 * math.ceil(room[1] / 0.01) + 1):
+                off = np.array([dx, dy])
+                z, low = fp.under(obstacles, centre[:2] + off + (eef[:2] - obj[:2]), self.yaw)
+                zr = float(np.max(z - low)) + 0.012 if len(z) else eef[2]
+                key = (round(zr, 3), float(np.linalg.norm(off)))
+                if best is None or key < best[0]:
+                    best = (key, off, zr)
+        _, self.release_off, zr = best
+        self.log.append(f"room(off={np.round(self.release_off, 3).tolist()},release={zr:.3f})")
+        return zr
 
     def _site_over_target(self) -> np.ndarray:
         """The site's xy that puts the object's centre over the target (the grasp's offset as it is now)."""
@@ -683,9 +808,11 @@ class PickPlaceExpert:
         start = eef.copy()
         if self.slide is not None:
             start[:2] += self.slide
+        self._slot()
         dest = self._site_over_target()
         z, low = fp.under(obstacles, dest, self.yaw)
-        self.z_release = float(np.max(z - low)) + 0.012 if len(z) else eef[2]
+        self.z_release = self._roomier_release(fp, obstacles, float(np.max(z - low)) + 0.012 if len(z) else eef[2])
+        dest = self._site_over_target()
         self.route = Route(fp, obstacles, start, dest, self.yaw, lift=eef[2] + 0.05)
         self.log.append(f"carry(slide={None if self.slide is None else np.round(self.slide, 2).tolist()},"
                         f"release={self.z_release:.3f},top={float(np.max(self.route.need)):.3f})")
@@ -833,10 +960,14 @@ class PickPlaceExpert:
             raise ExpertError(f"task {self.task}: {self.goal.obj!r}'s moving part has no collision geom to take hold of")
         return np.stack(out)
 
+    def _for_next(self) -> bool:
+        """A drawer opened with a goal after it (so that something goes in): opened only as far as that needs."""
+        return self.goal.kind == "open" and self.k + 1 < len(self.goals)
+
     def _plan_articulation(self) -> None:
         self._planned = True
         art, d = self.art, self.env.data
-        self.want_q = art.want(d, short=self.k + 1 < len(self.goals))
+        self.want_q = art.want(d, short=self._for_next())
         self.q0 = art.qpos(d)
         if art.slide:
             self._plan_drawer()
@@ -844,26 +975,46 @@ class PickPlaceExpert:
             self._plan_knob()
 
     def _plan_drawer(self) -> None:
-        """The drawer's handle (its part that stands out furthest along the pull) is pinched across its height, the
-        fingers pointing into the drawer, tipped ``PINCH_TIP`` below horizontal: the hand (21 cm along the closing
+        """Open: the drawer's handle (its part that stands out furthest along the pull) is pinched across its height,
+        the fingers pointing into the drawer, tipped ``PINCH_TIP`` below horizontal: the hand (21 cm along the closing
         axis) then stands clear of the cabinet above the handle and of the table below it. From ``PRE_PULL`` in
-        front of the handle the hand moves in, closes, and pulls along the joint's axis until the predicate holds."""
+        front of the handle the hand moves in, closes, and pulls along the joint's axis until the predicate holds.
+        Close: the closed fingers push the handle's front face along the slide, pointing down and tipped
+        ``PUSH_TIP`` toward the drawer, the closing axis across the slide: the fingers then lead the hand, which stays
+        clear of the cabinet's front when the drawer is in (a bottom drawer's handle is 4 cm over the table, too low
+        for the pinch's upright hand). The hand comes over the point in front of the handle before it goes down."""
         m, d = self.env.model, self.env.data
         a = self.art.axis(m, d) * (1.0 if self.want_q > self.q0 else -1.0)
         u = np.array([a[0], a[1], 0.0])
         if np.linalg.norm(u) < 0.5:
             raise ExpertError(f"task {self.task}: {self.goal.joints[0]!r} does not slide horizontally; the expert pulls "
-                              "drawers")
-        self.u = u = u / np.linalg.norm(u)
+                              "and pushes drawers")
+        self.u = u = u / np.linalg.norm(u)  # the way the drawer moves
+        self.out = out = -u if self.goal.kind == "close" else u  # the drawer's front: the way it opens
         geoms = self._body_corners(self.art.body)
-        handle = geoms[int(np.argmax((geoms @ u).max(axis=1)))]
+        handle = geoms[int(np.argmax((geoms @ out).max(axis=1)))]
         self.grasp_at = (handle.min(axis=0) + handle.max(axis=0)) / 2.0
-        t = PINCH_TIP
         z = np.array([0.0, 0.0, 1.0])
-        p = -u * math.cos(t) - z * math.sin(t)  # out of the fingertips: into the drawer, tipped down
-        c = u * math.sin(t) - z * math.cos(t)  # the closing axis, across the handle's height
+        self.waypoints = []
+        if self.goal.kind == "close":
+            t = PUSH_TIP
+            p = u * math.sin(t) - z * math.cos(t)  # out of the fingertips: down, tipped toward the drawer
+            c = np.cross(z, u)  # the closing axis: horizontal, across the slide
+            if abs(_wrap(math.atan2(c[1], c[0]) - self.yaw_now())) > math.pi / 2:
+                c = -c
+            # the fingers' leading point, ahead of the site along the push (their half width and their tips)
+            lead = FINGER_HALF_WIDTH * math.cos(t) - FINGER_BOTTOM * math.sin(t)
+            depth = float((handle.max(axis=0) - handle.min(axis=0)) @ np.abs(u)) / 2.0  # the handle's half depth
+            self.grasp_at -= u * (depth + lead + 0.003)  # the fingers 3 mm in front of the handle's front face
+            self.pre = self.grasp_at + out * PRE_PULL
+            top = float(geoms[..., 2].max()) - FINGER_BOTTOM + 0.04
+            self.waypoints = [np.array([*self.pre[:2], max(top, self.eef()[2])])]
+        else:
+            t = PINCH_TIP
+            p = -u * math.cos(t) - z * math.sin(t)  # out of the fingertips: into the drawer, tipped down
+            c = u * math.sin(t) - z * math.cos(t)  # the closing axis, across the handle's height
+            self.pre = self.grasp_at + u * PRE_PULL
         self.rot = np.stack([c, np.cross(p, c), p], axis=1)
-        self.pre = self.grasp_at + u * PRE_PULL
         self.log.append(f"drawer(q={self.q0:.3f},want={self.want_q:.3f},handle={np.round(self.grasp_at, 3).tolist()})")
         self._go("reach")
 
@@ -906,21 +1057,31 @@ class PickPlaceExpert:
     def _step_articulation(self) -> np.ndarray:
         art, d, eef = self.art, self.env.data, self.eef()
         done = art.holds(d)
-        if self.k + 1 < len(self.goals) and self._planned:  # opened for the next goal: as far as planned
+        if self._for_next() and self._planned:  # opened for the next goal: as far as planned
             done = done or (art.qpos(d) - self.want_q) * (self.want_q - self.q0) > -0.005
         if self.phase in ("reach", "insert", "approach", "descend") and done:  # already open / on: nothing to do
+            self.waypoints = []
             self._go("retreat")
+        shut = self.goal.kind == "close"  # a push with the fingers closed, not a pinch
+        hand = CLOSED if shut else OPEN
+        if self.phase == "reach" and self.waypoints:  # over the point in front of the handle first (a push)
+            if np.linalg.norm(self.waypoints[0] - eef) < 0.02 or self.t_phase > 80:
+                self.waypoints.pop(0)
+                self.t_phase = 1
+            return np.append(self._move(self.waypoints[0] if self.waypoints else self.pre), hand)
         if self.phase == "reach":  # in front of the handle, the wrist turned to the pinch
             aligned = float(np.linalg.norm(rotvec(self.rot @ self.eef_rot().T))) < math.radians(8)
             far = np.linalg.norm(self.pre - eef) > 0.01
             if (not far and aligned) or self.t_phase > 120:
                 self._go("insert")
-            return np.append(self._move(self.pre, vmax=1.0 if far else 0.5), OPEN)
+            return np.append(self._move(self.pre, vmax=1.0 if far else 0.5), hand)
         if self.phase == "insert":
             if np.linalg.norm(self.grasp_at - eef) < 0.005 or (self.t_phase > 8 and self._stuck()) or self.t_phase > 60:
                 self.hold_at = eef.copy()
                 self._go("close")
-            return np.append(self._move(self.grasp_at, vmax=0.5), OPEN)
+                if shut:  # nothing to grip: the push starts from here
+                    self.t_phase = 10
+            return np.append(self._move(self.grasp_at, vmax=0.5), hand)
         if self.phase == "close":
             if self.t_phase >= 10:
                 self.q_close = art.qpos(d)
@@ -932,7 +1093,7 @@ class PickPlaceExpert:
                 self._go("release")
             elif self.t_phase > 20 and self._stuck(window=10, eps=0.002):
                 return self._retry_articulation("pull stalled")
-            elif self.finger_width() < CLOSED_EMPTY - 0.0005:
+            elif not shut and self.finger_width() < CLOSED_EMPTY - 0.0005:
                 return self._retry_articulation("lost the handle")
             return np.append(self._move(self.pull_to, vmax=0.6), CLOSED)
         if self.phase == "approach":  # above the knob's grip
@@ -969,8 +1130,8 @@ class PickPlaceExpert:
                 self._go("retreat")
             return np.append(self._move(self.hold_at), OPEN)
         if self.phase == "retreat":  # out of the handle along the pull (a drawer), then up
-            if self.t_phase == 1:
-                back = self.u * 0.06 if self.art.slide and self.rot is not None else np.zeros(3)
+            if self.t_phase <= 1 and not self.waypoints:  # (a goal found done before it began enters at 0)
+                back = self.out * 0.06 if self.art.slide and self.rot is not None else np.zeros(3)
                 self.waypoints = [eef + back, eef + back + np.array([0.0, 0.0, 0.08])]
             wp = self.waypoints[0]
             if np.linalg.norm(wp - eef) < 0.01 or self.t_phase > 60:
@@ -992,7 +1153,7 @@ class PickPlaceExpert:
             self.waypoints = [self.eef() + np.array([0.0, 0.0, 0.05])]
         else:
             self._planned = False
-        back = self.u * 0.03 if self.art.slide else np.array([0.0, 0.0, 0.03])
+        back = self.out * 0.03 if self.art.slide else np.array([0.0, 0.0, 0.03])
         return np.append(self._move(self.eef() + back), OPEN)
 
     # -- push: an object slid along the table onto a region ----------------------------------------------------------
