@@ -13,6 +13,22 @@ import json
 from pathlib import Path
 
 
+def read_evals(items: list[str], keys: tuple[str, ...]) -> list[tuple[str, str, dict]]:
+    """(label, path, the eval JSON) per ``LABEL=EVAL.json`` item; a malformed item, or a JSON without one of ``keys``,
+    exits with what was expected."""
+    out = []
+    for item in items:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not path:
+            raise SystemExit(f"{item!r}: expected LABEL=EVAL.json, e.g. null_slot=runs/exp/press_button.json")
+        res = json.loads(Path(path).read_text())
+        for key in keys:
+            if key not in res:
+                raise SystemExit(f"{path}: no {key!r}; expected the JSON that `himem eval --out` writes")
+        out.append((label, path, res))
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("evals", nargs="+", metavar="LABEL=EVAL.json")
@@ -23,14 +39,7 @@ def main(argv: list[str] | None = None) -> dict:
     from himem.train.seed import numerics_info
 
     merged: dict[str, dict] = {}
-    for item in args.evals:
-        label, sep, path = item.partition("=")
-        if not sep or not label or not path:
-            raise SystemExit(f"{item!r}: expected LABEL=EVAL.json, e.g. null_slot=runs/exp/press_button.json")
-        res = json.loads(Path(path).read_text())
-        for key in ("task", "success_rate", "ci95", "episodes", "failures", "policy_config"):
-            if key not in res:
-                raise SystemExit(f"{path}: no {key!r}; expected the JSON that `himem eval --out` writes")
+    for label, _, res in read_evals(args.evals, ("task", "success_rate", "ci95", "episodes", "failures", "policy_config")):
         entry = merged.setdefault(label, {"policy": res.get("policy"), "config": res["policy_config"], "tasks": {}})
         entry["tasks"][res["task"]] = {k: res[k] for k in ("success_rate", "ci95", "episodes", "successes", "failures",
                                                            "seeds") if k in res}

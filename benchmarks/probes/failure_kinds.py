@@ -14,7 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from collect_evals import read_evals
 
 from himem.envs.memsuite.scene import COLORS
 
@@ -34,14 +38,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
 
     tables: dict[str, dict] = {}
-    for item in args.evals:
-        label, sep, path = item.partition("=")
-        if not sep or not label or not path:
-            raise SystemExit(f"{item!r}: expected LABEL=EVAL.json, e.g. himem=runs/full/eval/cover_blocks__himem.json")
-        res = json.loads(Path(path).read_text())
-        for key in ("task", "episodes", "successes", "failures"):
-            if key not in res:
-                raise SystemExit(f"{path}: no {key!r}; expected the JSON that `himem eval --out` writes")
+    for label, path, res in read_evals(args.evals, ("task", "episodes", "successes", "failures")):
         kinds: dict[str, int] = {}
         for reason, count in res["failures"].items():
             kinds[kind(reason)] = kinds.get(kind(reason), 0) + int(count)

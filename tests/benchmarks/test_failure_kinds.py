@@ -1,22 +1,15 @@
 """benchmarks/probes/failure_kinds.py: reasons that differ only in colours and numbers count as one kind; a file
 that is not an eval JSON is refused by name."""
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[2]
+from test_cue_probes import _load  # tests/benchmarks is on sys.path under pytest
 
 
 def _probe():
-    spec = importlib.util.spec_from_file_location("failure_kinds", ROOT / "benchmarks" / "probes" / "failure_kinds.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return _load("failure_kinds")
 
 
 def _eval(path: Path, failures: dict, successes: int) -> Path:
