@@ -41,7 +41,8 @@ def main(argv: list[str] | None = None) -> dict:
     for label, path, res in read_evals(args.evals, ("task", "episodes", "successes", "failures")):
         kinds: dict[str, int] = {}
         for reason, count in res["failures"].items():
-            kinds[kind(reason)] = kinds.get(kind(reason), 0) + int(count)
+            k = kind(reason)
+            kinds[k] = kinds.get(k, 0) + int(count)
         t = tables.setdefault(res["task"], {})
         t[label] = {"episodes": int(res["episodes"]), "successes": int(res["successes"]), "kinds": kinds,
                     "reasons": res["failures"], "file": str(path)}

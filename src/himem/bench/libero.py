@@ -150,9 +150,8 @@ DEFAULT_VARIANTS = ("himem", "no_memory")
 PLUS_LEVELS = (1, 2, 3)  # LIBERO-Plus's levels as the client grades them (docs/libero_plus.md)
 LABELS = {"expert": "scripted expert", "himem": "HiMem-WAM", "no_memory": "w/o memory", "no_stage2": "w/o Stage II"}
 PROTOCOL = ("LIBERO's (openpi's example): task order 0, episode i from the task's shipped init state i, numpy seeded "
-            "7000 + i, 10 no-op settle steps, at most 220 (spatial) / 280 (object) / 300 (goal) policy steps, success as the "
-            "env's "
-            "done (the BDDL goal), which ends the episode")
+            "7000 + i, 10 no-op settle steps, at most 220 (spatial) / 280 (object) / 300 (goal) policy steps, success "
+            "as the env's done (the BDDL goal), which ends the episode")
 
 
 @dataclass
@@ -546,7 +545,7 @@ def check_demonstrations(opts: LiberoOptions, summaries: dict[str, Path]) -> Non
         short = [t for t in opts.tasks if t not in per or per[t][1]["episodes"] < MIN_DEMOS]
         if short:
             t = short[0]
-            name, v = per.get(t, (f"task {t}", {"episodes": 0, "attempts": 0}))
+            name, v = per.get(t, ("not in the summary", {"episodes": 0, "attempts": 0}))
             keep = ",".join(str(x) for x in opts.tasks if x not in short)
             fix = f"run {s} with --tasks {keep}" if keep else f"leave {s} out of --suites"
             raise DataError(f"{path}: {s} task {t} ({name}) has {v['episodes']} demonstrations after {v['attempts']} "

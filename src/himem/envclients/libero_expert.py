@@ -927,11 +927,7 @@ class PickPlaceExpert:
                 self._go("release")
             return np.append(self._move(tgt, vmax=1.0 if np.linalg.norm(tgt - eef) > 0.04 else 0.6), CLOSED)
         if self.phase == "release":
-            if self.t_phase == 1:
-                self.hold_at = eef.copy()
-            if self.t_phase >= 8:
-                self._go("retreat")
-            return np.append(self._move(self.hold_at), OPEN)
+            return self._release(eef, steps=8)
         if self.phase == "retreat":
             if self.t_phase == 1:
                 self.hold_at = eef + np.array([0.0, 0.0, 0.08])
@@ -939,6 +935,15 @@ class PickPlaceExpert:
                 self._go("hold")
             return np.append(self._move(self.hold_at, vmax=0.6), OPEN)
         return self._hold_or_next(eef)
+
+    def _release(self, eef: np.ndarray, steps: int) -> np.ndarray:
+        """The "release" phase: the fingers open with the hand held where the phase began, then "retreat" after
+        ``steps`` steps."""
+        if self.t_phase == 1:
+            self.hold_at = eef.copy()
+        if self.t_phase >= steps:
+            self._go("retreat")
+        return np.append(self._move(self.hold_at), OPEN)
 
     def _hold_or_next(self, eef: np.ndarray, done: bool = True) -> np.ndarray:
         """The "hold" phase: on to the next goal once this one is done, else keep the hand where it stopped."""
@@ -1124,11 +1129,7 @@ class PickPlaceExpert:
             self.yaw = self.yaw_close + self.turn_sign * (self.want_q - self.q_close)
             return np.append(self._move(self.hold_at), CLOSED)
         if self.phase == "release":
-            if self.t_phase == 1:
-                self.hold_at = eef.copy()
-            if self.t_phase >= 6:
-                self._go("retreat")
-            return np.append(self._move(self.hold_at), OPEN)
+            return self._release(eef, steps=6)
         if self.phase == "retreat":  # out of the handle along the pull (a drawer), then up
             if self.t_phase <= 1 and not self.waypoints:  # (a goal found done before it began enters at 0)
                 back = self.out * 0.06 if self.art.slide and self.rot is not None else np.zeros(3)
